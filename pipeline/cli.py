@@ -1,0 +1,140 @@
+"""The ``grainpipe`` command line: one subcommand per stage.
+
+Subcommands are :class:`Command` objects. The analysis side's own (``info``, ``export``, ...) are listed here; other
+packages add theirs through the ``grainpipe.commands`` entry-point group, so this package never imports them.
+Every subcommand takes ``--config FILE``, ``--set key=value`` (repeatable) and ``--quiet``, and exits 0 on success
+and 2 on bad input with one line on standard error that names the file and the problem.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from importlib.metadata import entry_points
+from pathlib import Path
+from typing import Any, NoReturn
+
+from pipeline import __version__
+from pipeline.errors import InputError
+
+ENTRY_POINT_GROUP = "grainpipe.commands"
+COMMAND_ORDER = (
+    "simulate",
+    "render",
+    "detect",
+    "link",
+    "metrics",
+    "curve",
+    "run",
+    "sweep",
+    "validate",
+    "bench",
+    "export",
+    "info",
+)
+
+
+@dataclass(frozen=True)
+class Command:
+    """A subcommand: its name, one-line help, how it adds its arguments and what it runs."""
+
+    name: str
+    help: str
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int | None]
+    takes_config: bool = True
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line and exit status 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def progress(iterable: Any = None, *, total: int | None = None, desc: str = "", quiet: bool = False) -> Any:
+    """A tqdm progress bar on standard error, shown only on a terminal and never with ``--quiet``."""
+    from tqdm import tqdm
+
+    disable = quiet or not sys.stderr.isatty()
+    return tqdm(iterable, total=total, desc=desc, disable=disable, leave=False, unit="frame", dynamic_ncols=True)
+
+
+def output_path(text: str) -> Path:
+    """An output path argument, checked for a folder that exists before any work starts."""
+    path = Path(text)
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise InputError(path, f"cannot be written: folder {folder} does not exist")
+    if path.is_dir():
+        raise InputError(path, "is a folder; give a file name")
+    if not os.access(folder, os.W_OK):
+        raise InputError(path, f"cannot be written: folder {folder} is not writable")
+    return path
+
+
+def _builtin_commands() -> list[Command]:
+    from pipeline import commands
+
+    return list(commands.COMMANDS)
+
+
+def discover_commands() -> list[Command]:
+    """The analysis side's commands and those registered by other installed packages, in the design's order."""
+    found = {command.name: command for command in _builtin_commands()}
+    for point in entry_points(group=ENTRY_POINT_GROUP):
+        command = point.load()
+        found.setdefault(command.name, command)
+    rank = {name: index for index, name in enumerate(COMMAND_ORDER)}
+    return sorted(found.values(), key=lambda command: (rank.get(command.name, len(rank)), command.name))
+
+
+def build_parser(commands: Sequence[Command]) -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="grainpipe",
+        description="Structure of vibrated quasi-2D granular layers from high-speed video, "
+        "with a synthetic twin that knows the exact answers.",
+    )
+    parser.add_argument("--version", action="version", version=f"grainpipe {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+    for command in commands:
+        child = sub.add_parser(command.name, help=command.help, description=command.help)
+        command.add_arguments(child)
+        common = child.add_argument_group("common options")
+        if command.takes_config:
+            common.add_argument("--config", metavar="FILE", help="TOML file whose keys override the defaults")
+            common.add_argument(
+                "--set",
+                dest="overrides",
+                metavar="KEY=VALUE",
+                action="append",
+                default=[],
+                help="override one dotted key, e.g. --set effects.out_of_plane=false (repeatable)",
+            )
+        common.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
+        child.set_defaults(handler=command.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``grainpipe`` command line and return its exit status."""
+    parser = build_parser(discover_commands())
+    args = parser.parse_args(argv)
+    try:
+        status = args.handler(args)
+    except InputError as error:
+        print(f"grainpipe {args.command}: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"grainpipe {args.command}: interrupted; files already written are unchanged", file=sys.stderr)
+        return 130
+    return int(status or 0)
+
+
+def entry() -> NoReturn:
+    """Console-script entry point."""
+    sys.exit(main())

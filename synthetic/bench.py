@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -65,12 +66,13 @@ def step_cost(scene: Scene, steps: int, repeats: int) -> dict[str, float]:
     }
 
 
-def overlap_cost(scene: Scene, substeps: int, frames: int) -> dict[str, float]:
+def overlap_cost(scene: Scene, substeps: int, frames: int, overrides: Sequence[str] = ()) -> dict[str, float]:
     """Mean and maximum overlap (fractions of D) over every recorded pair in contact, and wall seconds per
     simulated second of the recording, at ``substeps`` physics steps per frame."""
     scene_k = load_scene(
         SCENES / f"{scene.name}.toml",
         overrides=[
+            *overrides,
             f"particles.phi={scene.particles.phi}",
             f"run.substeps={substeps}",
             'run.record="cell"',
@@ -97,13 +99,17 @@ def overlap_cost(scene: Scene, substeps: int, frames: int) -> dict[str, float]:
     }
 
 
-def bench_simulate(repeats: int, steps: int, frames: int) -> str:
-    """Run the simulation benchmarks and return the report as Markdown tables."""
+def bench_simulate(
+    repeats: int, steps: int, frames: int, config: str | None = None, overrides: Sequence[str] = ()
+) -> str:
+    """Run the simulation benchmarks and return the report as Markdown tables.
+
+    ``config`` and ``overrides`` change every benchmarked scene (e.g. ``run.solver_iterations=5``)."""
     lines = ["## Simulation step: full step against a bare pymunk Space.step (median of interleaved repeats)", ""]
     lines.append("| scene | φ | spheres | full step (ms) | bare step (ms) | ratio | steps/s | wall s per simulated s |")
     lines.append("|---|---|---|---|---|---|---|---|")
     for name, phi in (("paper", 0.80), ("paper", 0.72), ("small", 0.72), ("small", 0.80)):
-        scene = load_scene(SCENES / f"{name}.toml", overrides=[f"particles.phi={phi}"])
+        scene = load_scene(SCENES / f"{name}.toml", config, [*overrides, f"particles.phi={phi}"])
         cost = step_cost(scene, steps, repeats)
         lines.append(
             f"| {name} | {phi:.2f} | {cost['n']} | {1e3 * cost['full_s']:.3f} | {1e3 * cost['bare_s']:.3f} | "
@@ -115,9 +121,9 @@ def bench_simulate(repeats: int, steps: int, frames: int) -> str:
     )
     lines.append("|---|---|---|---|---|---|")
     for phi in (0.60, 0.80):
-        scene = load_scene(SCENES / "small.toml", overrides=[f"particles.phi={phi}"])
+        scene = load_scene(SCENES / "small.toml", config, [*overrides, f"particles.phi={phi}"])
         for substeps in (8, 16, 32, 48):
-            cost = overlap_cost(scene, substeps, frames)
+            cost = overlap_cost(scene, substeps, frames, overrides)
             step_us = 1e6 / (scene.camera.fps * substeps)
             lines.append(
                 f"| {phi:.2f} | {substeps} | {step_us:.1f} | {100 * cost['mean']:.3f} | {100 * cost['max']:.3f} | "
@@ -138,7 +144,7 @@ def _run_bench(args: argparse.Namespace) -> int:
     for name in ("repeats", "steps", "frames"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name}", "must be at least 1")
-    report = bench_simulate(args.repeats, args.steps, args.frames)
+    report = bench_simulate(args.repeats, args.steps, args.frames, args.config, args.overrides)
     print(report, end="")
     if args.output:
         Path(args.output).write_text(report, encoding="utf-8")
@@ -150,5 +156,4 @@ BENCH = Command(
     "measure what accuracy costs in time (medians, as ratios to an anchor timed in the same run)",
     _add_bench_arguments,
     _run_bench,
-    takes_config=False,
 )

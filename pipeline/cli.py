@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import NoReturn
 
 from pipeline import __version__
 from pipeline.errors import InputError
@@ -53,14 +53,6 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
-
-
-def progress(iterable: Any = None, *, total: int | None = None, desc: str = "", quiet: bool = False) -> Any:
-    """A tqdm progress bar on standard error, shown only on a terminal and never with ``--quiet``."""
-    from tqdm import tqdm
-
-    disable = quiet or not sys.stderr.isatty()
-    return tqdm(iterable, total=total, desc=desc, disable=disable, leave=False, unit="frame", dynamic_ncols=True)
 
 
 def output_path(text: str) -> Path:

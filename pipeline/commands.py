@@ -9,7 +9,7 @@ from pathlib import Path
 
 from pipeline.cli import Command, output_path
 from pipeline.errors import InputError
-from pipeline.store import CONFIG_ATTR_PREFIX, open_run
+from pipeline.store import CONFIG_ATTR_PREFIX, open_run, publish
 
 
 def _add_info_arguments(parser: argparse.ArgumentParser) -> None:
@@ -52,7 +52,7 @@ def _run_export(args: argparse.Namespace) -> int:
             frame.to_csv(temporary, index=False)
         else:
             frame.to_parquet(temporary, index=False)
-        os.replace(temporary, target)
+        publish(temporary, target)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
         raise

@@ -39,6 +39,17 @@ CONFIG_ATTR_PREFIX = "config_"
 COMPRESSION = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
 
 
+def publish(temporary: str | os.PathLike[str], target: str | os.PathLike[str]) -> None:
+    """Move a finished temporary file onto its target in one step, with the permissions a new file would get.
+
+    Temporary files are created private (mode 0600); the published file gets 0666 less the process's umask.
+    """
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(temporary, 0o666 & ~mask)
+    os.replace(temporary, target)
+
+
 def file_fingerprint(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Path, size in bytes and SHA-256 of an input file, for the run file's provenance attributes."""
     digest = hashlib.sha256()
@@ -209,7 +220,7 @@ def write_stage(
                 group = out.create_group(stage)
                 for name, frame in tables.items():
                     _write_table(group.create_group(name), frame)
-        os.replace(temporary, path)
+        publish(temporary, path)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
         raise

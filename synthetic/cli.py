@@ -1,5 +1,5 @@
 """The synthetic side's subcommands, registered with the ``grainpipe`` CLI through the ``grainpipe.commands`` entry
-points: ``simulate`` (and, in :mod:`synthetic.bench`, ``bench``)."""
+points: ``simulate`` and ``render`` (and, in :mod:`synthetic.bench`, ``bench``)."""
 
 from __future__ import annotations
 
@@ -7,11 +7,28 @@ import argparse
 import functools
 import time
 
-from pipeline.cli import Command, output_path, progress
+from pipeline.cli import Command, output_path
+from pipeline.config import build, merge, parse_overrides, read_toml, to_mapping
 from pipeline.errors import InputError
-from pipeline.store import file_fingerprint, write_stage
-from synthetic.scene import load_scene
+from pipeline.progress import progress
+from pipeline.store import CONFIG_ATTR_PREFIX, file_fingerprint, open_run, write_stage
+from synthetic.movie import AVI_CODECS, MovieWriter, check_movie_target
+from synthetic.render import Camera, render_movie
+from synthetic.scene import Scene, load_scene
 from synthetic.simulate import NotSteadyError, simulate
+
+FIXED_BY_SIMULATION = (
+    "seed",
+    "cell",
+    "particles",
+    "drive",
+    "run",
+    "camera.fps",
+    "camera.window_mm",
+    "camera.center_mm",
+    "effects.out_of_plane",
+)
+"""Scene keys that the truth already depends on: rendering cannot change them."""
 
 
 def _add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
@@ -54,4 +71,95 @@ SIMULATE = Command(
     "simulate the driven layer of a scene with pymunk and write its ground truth",
     _add_simulate_arguments,
     _run_simulate,
+)
+
+
+def _add_render_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("truth", metavar="TRUTH.h5", help="run file written by grainpipe simulate")
+    parser.add_argument("-o", "--output", required=True, metavar="MOVIE", help="MOVIE.avi, MOVIE.tif or MOVIE.h5")
+    parser.add_argument(
+        "--codec", default="raw", choices=sorted(AVI_CODECS), help="AVI codec: raw (default) and ffv1 are lossless"
+    )
+
+
+def _lookup(mapping: dict, dotted: str) -> object:
+    node: object = mapping
+    for part in dotted.split("."):
+        node = node.get(part) if isinstance(node, dict) else None
+    return node
+
+
+def render_scene(truth_path: str, config: str | None, overrides: list[str]) -> Scene:
+    """The scene a truth file was simulated with, with the camera, optics and effects changed as asked.
+
+    Raises
+    ------
+    InputError
+        If the file has no truth, or an override changes what the simulation fixed or is invalid.
+    """
+    run = open_run(truth_path)
+    if not run.has_table("truth") or run.config("truth") is None:
+        raise InputError(truth_path, "has no ground truth to render (write one with grainpipe simulate)")
+    import tomllib
+
+    recorded = tomllib.loads(run.config("truth"))
+    changes = merge(read_toml(config) if config else {}, parse_overrides(overrides))
+    scene = build(Scene, merge(recorded, changes), source=truth_path)
+    final = to_mapping(scene)
+    for key in FIXED_BY_SIMULATION:
+        if _lookup(final, key) != _lookup(recorded, key):
+            raise InputError(truth_path, f"'{key}' is fixed by the simulation; simulate again to change it")
+    return scene
+
+
+def _run_render(args: argparse.Namespace) -> int:
+    target = output_path(args.output)
+    scene = render_scene(args.truth, args.config, args.overrides)
+    camera_dtype = Camera.output_dtype(scene)
+    check_movie_target(target, camera_dtype, args.codec)
+    run = open_run(args.truth)
+    truth = run.table("truth")
+    started = time.perf_counter()
+    attrs = {
+        "fps": scene.camera.fps,
+        "mm_per_px": scene.mm_per_px,
+        "diameter_px": scene.diameter_px,
+        "bit_depth": scene.camera.bit_depth,
+        "look": scene.camera.look,
+    }
+    with MovieWriter(
+        target, tuple(reversed(scene.camera.sensor_px)), camera_dtype, scene.camera.fps, args.codec, attrs
+    ) as movie:
+        rendered = render_movie(truth, scene, movie.write, progress=functools.partial(progress, quiet=args.quiet))
+    kept = {key: value for key, value in run.attrs.items() if not key.startswith(CONFIG_ATTR_PREFIX)}
+    kept.update(
+        {
+            "mm_per_px": scene.mm_per_px,
+            "diameter_px": scene.diameter_px,
+            "movie_path": str(target),
+            "movie_frames": movie.count,
+            "camera_look": scene.camera.look,
+            "camera_bit_depth": scene.camera.bit_depth,
+            "camera_gain_dn_per_e": scene.camera.gain_dn_per_e,
+            "camera_exposure_s": scene.camera.exposure_s,
+            "camera_supersample": scene.camera.supersample,
+            "camera_effects": ",".join(name for name, on in to_mapping(scene.effects).items() if on),
+        }
+    )
+    write_stage(args.truth, "truth", {"truth": rendered}, attrs=kept, config_toml=scene.to_toml())
+    if not args.quiet:
+        elapsed = time.perf_counter() - started
+        bound = rendered[["crlb_x", "crlb_y"]].median()
+        print(
+            f"rendered {movie.count} frames ({scene.camera.look} look) to {target} in {elapsed:.1f} s "
+            f"({movie.count / elapsed:.0f} frames/s); median CRLB x {bound.crlb_x:.4f} px, y {bound.crlb_y:.4f} px"
+        )
+    return 0
+
+
+RENDER = Command(
+    "render",
+    "render the movie of a simulated scene with only the effects it names; add the CRLB to its truth",
+    _add_render_arguments,
+    _run_render,
 )

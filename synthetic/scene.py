@@ -76,13 +76,61 @@ class Drive:
 
 @dataclass(frozen=True)
 class Camera:
-    """The camera's field of view (a rectangle of the cell, in mm, centred at ``center_mm`` from the cell's centre),
-    its sensor in pixels (square pixels) and its frame rate."""
+    """The camera: its field of view (a rectangle of the cell, in mm, centred at ``center_mm`` from the cell's
+    centre), its sensor in pixels (square pixels), frame rate and exposure, and how it digitizes.
+
+    ``gain_dn_per_e`` converts photo-electrons to digital numbers; ``bit_depth`` 12 is stored in 16-bit words.
+    ``look`` picks the particle model of :mod:`synthetic.optics`; ``supersample`` is the number of samples per pixel
+    and axis with which the model is integrated over each pixel's area (the renderer's accuracy knob).
+    """
 
     fps: float = bounded(gt=0)
     window_mm: tuple[float, float] = bounded(gt=0)
     center_mm: tuple[float, float]
     sensor_px: tuple[int, int] = bounded(ge=8)
+    exposure_s: float = bounded(gt=0)
+    bit_depth: Literal[8, 12]
+    gain_dn_per_e: float = bounded(gt=0)
+    look: Literal["disk", "gaussian", "specular"]
+    supersample: int = bounded(ge=1, le=32)
+
+
+@dataclass(frozen=True)
+class Optics:
+    """What the camera sees, in photo-electrons per pixel and exposure.
+
+    * ``particle_e``: peak signal of a sphere; ``background_e``: the plate's level.
+    * ``disk`` look, the ideal particle of the authors' lab, [1 − tanh((r − D/2)/w)]/2 with w = ``edge_width_px``.
+    * ``gaussian`` look: exp(−r²/2s²) with s = ``spot_sigma_diameters`` · D, transparent (adds to the plate).
+    * ``specular`` look, a polished sphere under a ring light at ``light_angle_deg`` θ from the camera axis: an opaque
+      sphere of ``diffuse_fraction`` brightness, dark beyond 0.7 of its radius, with the light's reflection, a ring
+      of radius (D/2) sin(θ/2) and width ``highlight_width_px``.
+    * ``illumination`` effect: brightness changes linearly by ``gradient`` (relative) from the window's left edge to
+      its right edge and drops by ``vignetting`` (relative) at the corners, quadratically in the distance from the
+      centre.
+    * ``background`` effect: a static texture of relative contrast ``texture_contrast`` (standard deviation) and
+      correlation length ``texture_scale_mm``, like the sand-blasted plate.
+    * ``read_noise_e``: standard deviation of the read noise.
+    * ``out_of_plane`` effect: apparent diameter and brightness change by ``depth_size_per_mm`` and
+      ``depth_brightness_per_mm`` (relative, per mm of height above the gap's middle).
+    * ``motion_blur`` effect: the exposure is integrated over ``blur_samples`` instants.
+    """
+
+    particle_e: float = bounded(gt=0)
+    background_e: float = bounded(ge=0)
+    read_noise_e: float = bounded(ge=0)
+    edge_width_px: float = bounded(gt=0)
+    spot_sigma_diameters: float = bounded(gt=0, le=1)
+    light_angle_deg: float = bounded(ge=0, lt=180)
+    highlight_width_px: float = bounded(gt=0)
+    diffuse_fraction: float = bounded(ge=0, le=1)
+    gradient: float = bounded(ge=-1, le=1)
+    vignetting: float = bounded(ge=0, lt=1)
+    texture_contrast: float = bounded(ge=0, lt=1)
+    texture_scale_mm: float = bounded(gt=0)
+    depth_size_per_mm: float = bounded(gt=-1, lt=1)
+    depth_brightness_per_mm: float = bounded(gt=-1, lt=1)
+    blur_samples: int = bounded(ge=2, le=64)
 
 
 @dataclass(frozen=True)
@@ -114,9 +162,22 @@ class Run:
 
 @dataclass(frozen=True)
 class Effects:
-    """The physical effects the scene simulates; an effect that is off costs nothing."""
+    """The physical and optical effects the scene simulates and renders; an effect that is off costs nothing.
+
+    ``out_of_plane`` is simulated (heights in the gap) and rendered (size, brightness, occlusion); the others are
+    the camera's: ``motion_blur``, ``illumination``, ``background``, ``shot_noise`` (Poisson), ``read_noise``
+    (Gaussian), ``quantization`` (rounding to whole digital numbers) and ``saturation`` (clipping at the bit depth's
+    largest value). Frames without quantization or saturation are floating point, stored only in ``.h5`` movies.
+    """
 
     out_of_plane: bool
+    motion_blur: bool
+    illumination: bool
+    background: bool
+    shot_noise: bool
+    read_noise: bool
+    quantization: bool
+    saturation: bool
 
 
 @dataclass(frozen=True)
@@ -129,6 +190,7 @@ class Scene:
     particles: Particles
     drive: Drive
     camera: Camera
+    optics: Optics
     run: Run
     effects: Effects
 
@@ -208,6 +270,8 @@ class Scene:
             )
         if self.effects.out_of_plane and self.particles.polydispersity > 0:
             yield "effects.out_of_plane", "works with monodisperse spheres only (set particles.polydispersity = 0)"
+        if self.camera.exposure_s > 1.0 / self.camera.fps:
+            yield "camera.exposure_s", f"{self.camera.exposure_s:g} s is longer than a frame (1/fps)"
         run = self.run
         if run.equilibration_min_s > run.equilibration_max_s:
             yield "run.equilibration_min_s", "must not exceed run.equilibration_max_s"

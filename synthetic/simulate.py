@@ -37,6 +37,7 @@ import pymunk
 import pymunk.batch as batch
 from scipy.spatial import cKDTree
 
+from pipeline.progress import NoProgress
 from synthetic.scene import BUMP_DIAMETERS, BUMP_SPACING, Scene
 from synthetic.start import START_PHI, disordered_start, start_scale
 
@@ -439,7 +440,7 @@ def simulate(scene: Scene, progress: Callable[..., Any] | None = None) -> Simula
     min_frames = math.ceil(scene.run.equilibration_min_s * fps)
     max_frames = math.ceil(scene.run.equilibration_max_s * fps)
     window = max(1, math.ceil(scene.run.steady_window_s * fps))
-    bar = progress or _no_progress
+    bar = progress or NoProgress
 
     schedule = compression_schedule(scene)
     with bar(total=len(schedule), desc="compress") as ticker:
@@ -554,19 +555,3 @@ class _Recorder:
     def table(self) -> pd.DataFrame:
         columns = self.rows[0].keys()
         return pd.DataFrame({name: np.concatenate([row[name] for row in self.rows]) for name in columns})
-
-
-class _no_progress:
-    """Stands in for a progress bar when none is wanted."""
-
-    def __init__(self, total: int | None = None, desc: str = "") -> None:
-        pass
-
-    def __enter__(self) -> _no_progress:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        return None
-
-    def update(self, n: int = 1) -> None:
-        return None

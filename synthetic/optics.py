@@ -1,0 +1,162 @@
+"""Particle images: the radial models of the three looks, and their pixel-integrated templates.
+
+A look gives, for the distance r (px) from a sphere's centre, its relative brightness f(r) (peak ≈ 1) and its
+opacity α(r) (the fraction of the plate it hides; 0 for the transparent gaussian spot). The renderer composites
+``out ← out (1 − α) + A f`` for each sphere.
+
+Templates hold each look integrated over every pixel's area (``supersample`` × ``supersample`` samples per pixel)
+for the sphere's centre at each of (K + 1)² sub-pixel phases, K = :data:`PHASES`, with the derivatives of f and α
+with respect to the centre. A sphere at any position is drawn by bilinear interpolation between the four nearest
+phases: the interpolated image's sum and first moments are exactly linear in the phase, so its intensity centroid
+carries no interpolation bias, and its pixel values differ from the exact integral by O((1/K)² ∂²f/∂x²).
+
+The ideal particle is that of the convolution-based least-squares method of the authors' lab (M. D. Shattuck,
+Levich Institute): I(r) = [1 − tanh((r − D/2)/w)] / 2.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+PHASES = 16
+"""Sub-pixel phases per pixel and axis at which templates are integrated."""
+TAIL = 1e-7
+"""Relative brightness below which a look's tail is cut off."""
+DERIVATIVE_STEP_PX = 1e-3
+
+
+@dataclass(frozen=True)
+class Look:
+    """The radial model of one sphere's image, in pixels.
+
+    Parameters
+    ----------
+    kind
+        ``"disk"``, ``"gaussian"`` or ``"specular"``.
+    radius_px
+        Apparent radius D/2 of the sphere.
+    edge_width_px
+        w of the tanh edge (disk and specular).
+    sigma_px
+        s of the gaussian spot.
+    ring_radius_px, highlight_width_px, diffuse
+        The specular look's reflection ring (radius and Gaussian width) and body brightness.
+    """
+
+    kind: str
+    radius_px: float
+    edge_width_px: float
+    sigma_px: float
+    ring_radius_px: float
+    highlight_width_px: float
+    diffuse: float
+
+    @property
+    def opaque(self) -> bool:
+        return self.kind != "gaussian"
+
+    @property
+    def extent_px(self) -> float:
+        """Distance from the centre beyond which f and α are below :data:`TAIL`."""
+        if self.kind == "gaussian":
+            return self.sigma_px * math.sqrt(-2.0 * math.log(TAIL))
+        return self.radius_px + self.edge_width_px * 0.5 * math.log(1.0 / TAIL)
+
+    def edge(self, r: np.ndarray) -> np.ndarray:
+        """The ideal particle [1 − tanh((r − R)/w)] / 2, written with exp for accuracy in the tail."""
+        return 1.0 / (1.0 + np.exp(2.0 * (r - self.radius_px) / self.edge_width_px))
+
+    def profile(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Brightness f(r) and opacity α(r) at distances ``r`` (px)."""
+        if self.kind == "gaussian":
+            return np.exp(-0.5 * (r / self.sigma_px) ** 2), np.zeros_like(r)
+        alpha = self.edge(r)
+        if self.kind == "disk":
+            return alpha, alpha
+        rim = 0.7 * self.radius_px
+        body = self.diffuse / (1.0 + np.exp(2.0 * (r - rim) / self.edge_width_px))
+        ring = np.exp(-0.5 * ((r - self.ring_radius_px) / self.highlight_width_px) ** 2)
+        return alpha * np.minimum(body + ring, 1.0), alpha
+
+
+def look_for(kind: str, diameter_px: float, optics: object, scale: float = 1.0) -> Look:
+    """The :class:`Look` of the scene's camera for a sphere whose apparent diameter is ``scale`` · D."""
+    radius = 0.5 * diameter_px * scale
+    return Look(
+        kind=kind,
+        radius_px=radius,
+        edge_width_px=optics.edge_width_px,
+        sigma_px=optics.spot_sigma_diameters * diameter_px * scale,
+        ring_radius_px=radius * math.sin(math.radians(optics.light_angle_deg) / 2.0),
+        highlight_width_px=optics.highlight_width_px,
+        diffuse=optics.diffuse_fraction,
+    )
+
+
+@dataclass(frozen=True)
+class Templates:
+    """Pixel-integrated images of one look at (K + 1)² sub-pixel phases, as float32 arrays of shape
+    (K + 1, K + 1, P, P): index [b, a, row, column] for the centre at (c + b/K, c + a/K) in patch pixels
+    (row, column), c = ``centre``. ``dfdx`` etc. are derivatives with respect to the centre's x and y."""
+
+    look: Look
+    phases: int
+    centre: int
+    f: np.ndarray
+    alpha: np.ndarray
+    dfdx: np.ndarray
+    dfdy: np.ndarray
+    dadx: np.ndarray
+    dady: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return self.f.shape[-1]
+
+
+@functools.lru_cache(maxsize=8)
+def build_templates(look: Look, supersample: int, phases: int = PHASES, centre: int = 0) -> Templates:
+    """Integrate ``look`` over each pixel with ``supersample``² samples for every sub-pixel phase (cached: the
+    templates of a look are built once per process). ``centre`` enlarges the patch to at least 2 centre + 1
+    pixels, so that the templates of spheres of several sizes share one shape.
+
+    Derivatives come from the radial derivative: ∂f/∂x_c = −f′(r) (x − x_c)/r, with f′ by a central difference.
+    """
+    centre = max(math.ceil(look.extent_px) + 1, centre)
+    size = 2 * centre + 1
+    offsets = (np.arange(supersample) + 0.5) / supersample - 0.5
+    pixel = np.arange(size, dtype=np.float64)
+    sample = (pixel[:, None] + offsets[None, :]).ravel()  # sample coordinates along one axis, grouped by pixel
+    phase = np.arange(phases + 1) / phases
+    shape = (phases + 1, phases + 1, size, size)
+    arrays = {name: np.empty(shape, dtype=np.float32) for name in ("f", "alpha", "dfdx", "dfdy", "dadx", "dady")}
+    dx = sample[None, :] - (centre + phase[:, None])  # (phase, sample) along x; the same along y
+    step = DERIVATIVE_STEP_PX
+    for b in range(phases + 1):
+        ry = dx[b][:, None]  # (sample y, 1)
+        rx = dx[:, None, :]  # (phase a, 1, sample x)
+        r = np.sqrt(rx**2 + ry**2)
+        f, alpha = look.profile(r)
+        f_hi, alpha_hi = look.profile(r + step)
+        f_lo, alpha_lo = look.profile(np.abs(r - step))
+        safe = np.where(r > 0, r, 1.0)
+        df_dr = (f_hi - f_lo) / (2 * step)
+        da_dr = (alpha_hi - alpha_lo) / (2 * step)
+        # ∂/∂x_c of g(|p − c|) = −g′(r) (p_x − c_x)/r; zero at r = 0 by symmetry.
+        cos_x = np.where(r > 0, rx / safe, 0.0)
+        cos_y = np.where(r > 0, ry / safe, 0.0)
+        for name, values in (
+            ("f", f),
+            ("alpha", alpha),
+            ("dfdx", -df_dr * cos_x),
+            ("dfdy", -df_dr * cos_y),
+            ("dadx", -da_dr * cos_x),
+            ("dady", -da_dr * cos_y),
+        ):
+            pooled = values.reshape(phases + 1, size, supersample, size, supersample).mean(axis=(2, 4))
+            arrays[name][b] = pooled
+    return Templates(look=look, phases=phases, centre=centre, **arrays)

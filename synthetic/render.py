@@ -1,0 +1,609 @@
+"""The synthetic camera: frames of the scene's window rendered from ground truth, with only the effects the scene
+names, and the Cramér–Rao lower bound of every sphere's position for that rendering and noise model.
+
+Image formation, per pixel k, in photo-electrons:
+
+    μ_k = L_k · C_k,   C = composite over spheres of  C ← C (1 − α_i) + A_i f_i,  starting from the plate B_k,
+
+with f_i, α_i the pixel-integrated look of sphere i (:mod:`synthetic.optics`), A_i its peak signal, B the plate
+(``optics.background_e``, times the static texture with ``effects.background``) and L the illumination map
+(``effects.illumination``; 1 otherwise). With ``effects.motion_blur`` the composite is averaged over
+``optics.blur_samples`` instants spread evenly over the exposure, centred on the frame's instant, each sphere moving
+with its recorded velocity. With ``effects.out_of_plane`` spheres are composited from the bottom plate up, so the
+upper sphere hides the lower, and their apparent size and brightness follow their height.
+
+Noise: shot noise is Poisson in μ_k (drawn exactly below :data:`POISSON_EXACT_BELOW_E` electrons, by its Gaussian
+limit N(μ, μ) above), read noise N(0, σ_r²). Digitization multiplies by the gain, rounds (``quantization``) and
+clips to [0, 2^bits − 1] (``saturation``).
+
+Cramér–Rao bound: with pixel variance v_k (in DN²: g²(μ_k + σ_r²) + 1/12 for the effects that are on), the Fisher
+information of sphere i's centre is I_ab = Σ_k (∂μ_k/∂θ_a)(∂μ_k/∂θ_b)/v_k (Mortensen et al., Nat. Methods 7, 377
+(2010)), and crlb_x = √[I⁻¹]_xx. The derivative is that of the sphere's own term, L (A ∂f/∂θ − B ∂α/∂θ),
+averaged over the exposure; a sphere that another covers in projection is treated as if uncovered.
+
+Randomness: frame n's noise comes from ``numpy.random.default_rng([seed, 2, n])`` and the plate texture from
+``default_rng([seed, 1])``, so the same seed gives identical frames whatever the order or thread that renders them.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numba
+import numpy as np
+import pandas as pd
+from scipy.ndimage import gaussian_filter
+
+from pipeline.progress import NoProgress
+from synthetic.optics import Templates, build_templates, look_for
+from synthetic.scene import Scene
+
+SLOPE_TAIL = 1e-5
+"""Template derivatives below this fraction of their largest value are left out of the Fisher information (their
+squared contribution is below 1e-10 of the largest)."""
+POISSON_EXACT_BELOW_E = 100.0
+"""Mean signal (electrons) below which shot noise is drawn from the Poisson distribution itself."""
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True, inline="always")
+def _phase(x, phases):  # pragma: no cover - compiled
+    """Integer pixel, template phase index and bilinear weight of one coordinate."""
+    pixel = math.floor(x)
+    u = (x - pixel) * phases
+    index = min(int(u), phases - 1)
+    return pixel, index, u - index
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True, inline="always")
+def _lerp(table, k, b, a, row, col, w00, w01, w10, w11):  # pragma: no cover - compiled
+    return (
+        w00 * table[k, b, a, row, col]
+        + w01 * table[k, b, a + 1, row, col]
+        + w10 * table[k, b + 1, a, row, col]
+        + w11 * table[k, b + 1, a + 1, row, col]
+    )
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True)
+def _composite(out, xs, ys, amps, kinds, f, alpha, opaque, same, phases, centre, spans):  # pragma: no cover
+    """Composite spheres into ``out`` in the given order: out ← out (1 − α) + A f (α = 0 when not opaque; f is
+    not read when ``same``, f = α)."""
+    height, width = out.shape
+    size = f.shape[-1]
+    for n in range(xs.shape[0]):
+        ix, a, tx = _phase(xs[n], phases)
+        iy, b, ty = _phase(ys[n], phases)
+        # Single precision inside the patch loop lets LLVM vectorize it; positions stay double precision.
+        w00 = np.float32((1.0 - ty) * (1.0 - tx))
+        w01 = np.float32((1.0 - ty) * tx)
+        w10 = np.float32(ty * (1.0 - tx))
+        w11 = np.float32(ty * tx)
+        one = np.float32(1.0)
+        k = kinds[n]
+        amp = np.float32(amps[n])
+        top = iy - centre
+        left = ix - centre
+        for row in range(size):
+            y = top + row
+            if y < 0 or y >= height:
+                continue
+            for col in range(max(spans[row, 0], -left), min(spans[row, 1], width - left)):
+                x = left + col
+                if same:
+                    cover = _lerp(alpha, k, b, a, row, col, w00, w01, w10, w11)
+                    out[y, x] = out[y, x] * (one - cover) + amp * cover
+                    continue
+                value = amp * _lerp(f, k, b, a, row, col, w00, w01, w10, w11)
+                if opaque:
+                    out[y, x] = out[y, x] * (one - _lerp(alpha, k, b, a, row, col, w00, w01, w10, w11)) + value
+                else:
+                    out[y, x] += value
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True, inline="always")
+def _gradient(
+    dfdx, dfdy, dadx, dady, k, b, a, row, col, w00, w01, w10, w11, amp, plate, alpha_terms, same
+):  # pragma: no cover
+    """∂μ/∂x and ∂μ/∂y of one sphere's term A f − B α at one patch pixel (before illumination)."""
+    if same:  # f = α (the disk look): (A − B) ∂α
+        scale = amp - plate
+        return (
+            scale * _lerp(dadx, k, b, a, row, col, w00, w01, w10, w11),
+            scale * _lerp(dady, k, b, a, row, col, w00, w01, w10, w11),
+        )
+    gx = amp * _lerp(dfdx, k, b, a, row, col, w00, w01, w10, w11)
+    gy = amp * _lerp(dfdy, k, b, a, row, col, w00, w01, w10, w11)
+    if alpha_terms:
+        gx -= plate * _lerp(dadx, k, b, a, row, col, w00, w01, w10, w11)
+        gy -= plate * _lerp(dady, k, b, a, row, col, w00, w01, w10, w11)
+    return gx, gy
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True)
+def _fisher(
+    variance,
+    light,
+    plate,
+    xs,
+    ys,
+    amps,
+    kinds,
+    dfdx,
+    dfdy,
+    dadx,
+    dady,
+    alpha_terms,
+    same,
+    phases,
+    centre,
+    margin,
+    spans,
+):  # pragma: no cover - compiled
+    """Fisher information (I_xx, I_yy, I_xy) of each sphere; xs, ys have shape (spheres, instants)."""
+    height, width = variance.shape
+    size = dfdx.shape[-1]
+    spheres, instants = xs.shape
+    span = size + 2 * margin
+    out = np.zeros((spheres, 3))
+    grad_x = np.zeros((span, span))
+    grad_y = np.zeros((span, span))
+    for n in range(spheres):
+        k = kinds[n]
+        amp = amps[n]
+        if instants == 1:
+            ix, a, tx = _phase(xs[n, 0], phases)
+            iy, b, ty = _phase(ys[n, 0], phases)
+            w00 = (1.0 - ty) * (1.0 - tx)
+            w01 = (1.0 - ty) * tx
+            w10 = ty * (1.0 - tx)
+            w11 = ty * tx
+            top = iy - centre
+            left = ix - centre
+            sxx = 0.0
+            syy = 0.0
+            sxy = 0.0
+            for row in range(size):
+                y = top + row
+                if y < 0 or y >= height:
+                    continue
+                for segment in range(0, spans.shape[1], 2):
+                    for col in range(max(spans[row, segment], -left), min(spans[row, segment + 1], width - left)):
+                        x = left + col
+                        gx, gy = _gradient(
+                            dfdx,
+                            dfdy,
+                            dadx,
+                            dady,
+                            k,
+                            b,
+                            a,
+                            row,
+                            col,
+                            w00,
+                            w01,
+                            w10,
+                            w11,
+                            amp,
+                            plate[y, x],
+                            alpha_terms,
+                            same,
+                        )
+                        weight = light[y, x] * light[y, x] / variance[y, x]
+                        sxx += gx * gx * weight
+                        syy += gy * gy * weight
+                        sxy += gx * gy * weight
+            out[n, 0] = sxx
+            out[n, 1] = syy
+            out[n, 2] = sxy
+            continue
+        # Motion blur: the derivative of the exposure's mean image, accumulated over instants, then squared.
+        grad_x[:, :] = 0.0
+        grad_y[:, :] = 0.0
+        base_x = math.floor(xs[n, instants // 2]) - centre - margin
+        base_y = math.floor(ys[n, instants // 2]) - centre - margin
+        for m in range(instants):
+            ix, a, tx = _phase(xs[n, m], phases)
+            iy, b, ty = _phase(ys[n, m], phases)
+            w00 = (1.0 - ty) * (1.0 - tx)
+            w01 = (1.0 - ty) * tx
+            w10 = ty * (1.0 - tx)
+            w11 = ty * tx
+            for row in range(size):
+                gy_index = iy - centre - base_y + row
+                y = base_y + gy_index
+                if gy_index < 0 or gy_index >= span or y < 0 or y >= height:
+                    continue
+                for segment in range(0, spans.shape[1], 2):
+                    for col in range(spans[row, segment], spans[row, segment + 1]):
+                        gx_index = ix - centre - base_x + col
+                        x = base_x + gx_index
+                        if gx_index < 0 or gx_index >= span or x < 0 or x >= width:
+                            continue
+                        gx, gy = _gradient(
+                            dfdx,
+                            dfdy,
+                            dadx,
+                            dady,
+                            k,
+                            b,
+                            a,
+                            row,
+                            col,
+                            w00,
+                            w01,
+                            w10,
+                            w11,
+                            amp,
+                            plate[y, x],
+                            alpha_terms,
+                            same,
+                        )
+                        grad_x[gy_index, gx_index] += gx / instants
+                        grad_y[gy_index, gx_index] += gy / instants
+        for gy_index in range(span):
+            y = base_y + gy_index
+            if y < 0 or y >= height:
+                continue
+            for gx_index in range(span):
+                x = base_x + gx_index
+                if x < 0 or x >= width:
+                    continue
+                weight = light[y, x] * light[y, x] / variance[y, x]
+                gx = grad_x[gy_index, gx_index]
+                gy = grad_y[gy_index, gx_index]
+                out[n, 0] += gx * gx * weight
+                out[n, 1] += gy * gy * weight
+                out[n, 2] += gx * gy * weight
+    return out
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True)
+def _digitize(expected, normal, read, shot, gain, quantize, saturate, full_scale, exact_below, out):  # pragma: no cover
+    """Noise (Gaussian limit of shot noise plus read noise), gain, rounding and clipping into ``out``; returns the
+    number of pixels whose mean is below ``exact_below`` (their shot noise must be drawn exactly)."""
+    height, width = expected.shape
+    low = 0
+    for y in range(height):
+        for x in range(width):
+            mean = expected[y, x]
+            variance = read * read
+            if shot:
+                variance += mean
+                if mean < exact_below:
+                    low += 1
+            value = (mean + math.sqrt(variance) * normal[y, x]) * gain
+            if quantize:
+                value = math.floor(value + 0.5)
+            if saturate:
+                value = min(max(value, 0.0), full_scale)
+            out[y, x] = value
+    return low
+
+
+@dataclass(frozen=True)
+class FrameInput:
+    """The spheres of one frame: centres (px) and velocities (px/s), heights (mm) with out-of-plane motion."""
+
+    x: np.ndarray
+    y: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    z: np.ndarray | None = None
+
+
+class Camera:
+    """Renders frames of one scene. Templates, the plate and the illumination map are built once.
+
+    Parameters
+    ----------
+    scene
+        The validated scene (camera, optics and effects are read from it).
+    """
+
+    def __init__(self, scene: Scene) -> None:
+        self.scene = scene
+        camera, optics = scene.camera, scene.optics
+        self.width, self.height = camera.sensor_px
+        self.gain = camera.gain_dn_per_e
+        self.full_scale = float(2**camera.bit_depth - 1)
+        self.dtype = self.output_dtype(scene)
+        diameter_mm = scene.particles.diameter_mm
+        self.z_middle_mm = 0.5 * scene.cell.gap_diameters * diameter_mm
+        self.level_scales = self._level_scales()
+        looks = [look_for(camera.look, scene.diameter_px, optics, scale) for scale in self.level_scales]
+        centre = max(math.ceil(look.extent_px) + 1 for look in looks)
+        templates = [build_templates(look, camera.supersample, centre=centre) for look in looks]
+        self.templates: Templates = templates[0]
+        self.stack = {
+            name: np.stack([getattr(t, name) for t in templates])
+            for name in ("f", "alpha", "dfdx", "dfdy", "dadx", "dady")
+        }
+        self.opaque = templates[0].look.opaque
+        self.same_f_alpha = camera.look == "disk"
+        tail = np.float32(1e-7)
+        image = (np.abs(self.stack["f"]) > tail) | (np.abs(self.stack["alpha"]) > tail)
+        slope = sum(np.abs(self.stack[name]) for name in ("dfdx", "dfdy", "dadx", "dady"))
+        slope = slope > SLOPE_TAIL * slope.max()
+        self.image_spans = _row_spans(image)
+        self.slope_spans = _row_spans(slope, segments=2)
+        self.plate = self._plate()
+        self.light = self._light()
+        self.exposure_instants = self._instants()
+
+    @staticmethod
+    def output_dtype(scene: Scene) -> np.dtype:
+        """uint8 or uint16 frames for an 8- or 12-bit camera; float32 without quantization or saturation."""
+        if scene.effects.quantization and scene.effects.saturation:
+            return np.dtype(np.uint8 if scene.camera.bit_depth == 8 else np.uint16)
+        return np.dtype(np.float32)
+
+    def _level_scales(self) -> np.ndarray:
+        """Apparent-size factors of the sphere images: one, or one per height level with out-of-plane motion."""
+        if not self.scene.effects.out_of_plane:
+            return np.array([1.0])
+        from synthetic.simulate import HEIGHT_LEVELS
+
+        diameter = self.scene.particles.diameter_mm
+        heights = np.linspace(diameter / 2, self.scene.cell.gap_diameters * diameter - diameter / 2, HEIGHT_LEVELS)
+        return 1.0 + self.scene.optics.depth_size_per_mm * (heights - self.z_middle_mm)
+
+    def _plate(self) -> np.ndarray:
+        level = self.scene.optics.background_e
+        plate = np.full((self.height, self.width), level, dtype=np.float32)
+        if self.scene.effects.background and level > 0:
+            rng = np.random.default_rng([self.scene.seed, 1])
+            sigma = self.scene.optics.texture_scale_mm / self.scene.mm_per_px
+            field = gaussian_filter(rng.standard_normal((self.height, self.width)), sigma, mode="wrap")
+            field /= field.std()
+            plate *= (1.0 + self.scene.optics.texture_contrast * field).astype(np.float32)
+        return plate
+
+    def _light(self) -> np.ndarray:
+        if not self.scene.effects.illumination:
+            return np.ones((self.height, self.width), dtype=np.float32)
+        return illumination_map(self.width, self.height, self.scene.optics.gradient, self.scene.optics.vignetting)
+
+    def _instants(self) -> np.ndarray:
+        """Times (s) relative to the frame's instant at which the exposure is sampled."""
+        if not self.scene.effects.motion_blur:
+            return np.zeros(1)
+        count = self.scene.optics.blur_samples
+        return self.scene.camera.exposure_s * ((np.arange(count) + 0.5) / count - 0.5)
+
+    def _spheres(self, frame: FrameInput) -> tuple[np.ndarray, ...]:
+        """Order (bottom first), amplitudes and template indices of a frame's spheres."""
+        amps = np.full(len(frame.x), self.scene.optics.particle_e)
+        kinds = np.zeros(len(frame.x), dtype=np.int64)
+        if frame.z is None:
+            order = np.arange(len(frame.x))
+        else:
+            order = np.argsort(frame.z, kind="stable")
+            amps = amps * (1.0 + self.scene.optics.depth_brightness_per_mm * (frame.z - self.z_middle_mm))
+            heights = np.linspace(0.0, 1.0, len(self.level_scales))
+            span = self.scene.cell.gap_diameters * self.scene.particles.diameter_mm - self.scene.particles.diameter_mm
+            relative = (frame.z - self.scene.particles.diameter_mm / 2) / span if span > 0 else np.zeros(len(frame.z))
+            kinds = np.abs(relative[:, None] - heights[None, :]).argmin(axis=1)
+        return order, amps, kinds
+
+    def expected(self, frame: FrameInput) -> np.ndarray:
+        """The noise-free image μ in photo-electrons (float32, height × width)."""
+        order, amps, kinds = self._spheres(frame)
+        instants = self.exposure_instants
+        total = None
+        for instant in instants:
+            layer = self.plate.copy()
+            _composite(
+                layer,
+                (frame.x + frame.vx * instant)[order],
+                (frame.y + frame.vy * instant)[order],
+                amps[order],
+                kinds[order],
+                self.stack["f"],
+                self.stack["alpha"],
+                self.opaque,
+                self.same_f_alpha,
+                self.templates.phases,
+                self.templates.centre,
+                self.image_spans,
+            )
+            total = layer if total is None else total + layer
+        if len(instants) > 1:
+            total /= len(instants)
+        if self.scene.effects.illumination:
+            total *= self.light
+        return total
+
+    def variance_dn2(self, expected_e: np.ndarray) -> np.ndarray:
+        """Per-pixel noise variance in DN² for the noise effects that are on (at least a tiny floor)."""
+        effects = self.scene.effects
+        variance_e = np.zeros_like(expected_e)
+        if effects.shot_noise:
+            variance_e += np.maximum(expected_e, 0.0)
+        if effects.read_noise:
+            variance_e += self.scene.optics.read_noise_e**2
+        variance = variance_e * self.gain**2
+        if effects.quantization:
+            variance += 1.0 / 12.0
+        return np.maximum(variance, 1e-12)
+
+    def digitize(self, expected_e: np.ndarray, frame_index: int) -> np.ndarray:
+        """One recorded frame: noise on μ, gain, rounding and clipping for the effects that are on.
+
+        The pixels' normal deviates come from OpenCV's generator (``cv2.randn``, a quarter of the cost of numpy's
+        here), seeded for each frame from ``numpy.random.default_rng([seed, 2, frame])``; the exact Poisson draws
+        below :data:`POISSON_EXACT_BELOW_E` come from that numpy generator itself.
+        """
+        effects = self.scene.effects
+        out = np.empty(expected_e.shape, dtype=self.dtype)
+        noisy = effects.shot_noise or effects.read_noise
+        read = self.scene.optics.read_noise_e if effects.read_noise else 0.0
+        normal = np.zeros(expected_e.shape, dtype=np.float32)
+        rng = None
+        if noisy:
+            rng = np.random.default_rng([self.scene.seed, 2, frame_index])
+            cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
+            cv2.randn(normal, 0.0, 1.0)
+        low = _digitize(
+            expected_e,
+            normal,
+            read,
+            effects.shot_noise,
+            self.gain,
+            effects.quantization,
+            effects.saturation,
+            self.full_scale,
+            POISSON_EXACT_BELOW_E,
+            out,
+        )
+        if low:
+            exact = expected_e < POISSON_EXACT_BELOW_E
+            value = (rng.poisson(expected_e[exact]) + read * normal[exact]) * self.gain
+            if effects.quantization:
+                value = np.floor(value + 0.5)
+            if effects.saturation:
+                value = np.clip(value, 0.0, self.full_scale)
+            out[exact] = value
+        return out
+
+    def crlb(self, frame: FrameInput, expected_e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Cramér–Rao lower bounds (px) of each sphere's x and y in this frame; NaN where the bound is undefined
+        (a sphere whose image lies wholly outside the frame)."""
+        _, amps, kinds = self._spheres(frame)
+        instants = self.exposure_instants
+        xs = frame.x[:, None] + frame.vx[:, None] * instants[None, :]
+        ys = frame.y[:, None] + frame.vy[:, None] * instants[None, :]
+        reach = np.max(np.abs(np.concatenate([xs - frame.x[:, None], ys - frame.y[:, None]], axis=1)), initial=0.0)
+        gain = self.gain
+        plate_dn = self.plate * gain
+        information = _fisher(
+            self.variance_dn2(expected_e),
+            self.light,
+            plate_dn,
+            xs,
+            ys,
+            amps * gain,
+            kinds,
+            self.stack["dfdx"],
+            self.stack["dfdy"],
+            self.stack["dadx"],
+            self.stack["dady"],
+            self.opaque and bool(np.any(plate_dn)),
+            self.same_f_alpha,
+            self.templates.phases,
+            self.templates.centre,
+            math.ceil(reach) + 1,
+            self.slope_spans,
+        )
+        xx, yy, xy = information[:, 0], information[:, 1], information[:, 2]
+        determinant = xx * yy - xy * xy
+        with np.errstate(divide="ignore", invalid="ignore"):
+            crlb_x = np.sqrt(yy / determinant)
+            crlb_y = np.sqrt(xx / determinant)
+        undefined = ~(determinant > 0)
+        crlb_x[undefined] = np.nan
+        crlb_y[undefined] = np.nan
+        return crlb_x, crlb_y
+
+
+def _row_spans(mask: np.ndarray, segments: int = 1) -> np.ndarray:
+    """For each row of a template patch, up to ``segments`` half-open column ranges [lo, hi) outside which every
+    template of every phase and level is zero; shape (rows, 2 · segments). With two segments a ring (the derivative
+    of a disk) skips its hollow middle; the first segment then covers the row when it has no gap."""
+    patch = mask.reshape(-1, *mask.shape[-2:]).any(axis=0)
+    spans = np.zeros((patch.shape[0], 2 * segments), dtype=np.int64)
+    for row, values in enumerate(patch):
+        columns = np.flatnonzero(values)
+        if not len(columns):
+            continue
+        gaps = np.flatnonzero(np.diff(columns) > 1)
+        if segments == 2 and len(gaps):
+            widest = gaps[np.argmax(np.diff(columns)[gaps])]
+            spans[row] = columns[0], columns[widest] + 1, columns[widest + 1], columns[-1] + 1
+        else:
+            spans[row, :2] = columns[0], columns[-1] + 1
+    return spans
+
+
+def illumination_map(width: int, height: int, gradient: float, vignetting: float) -> np.ndarray:
+    """Relative illumination: (1 + g (x − x_c)/(W − 1)) (1 − v r²/r_corner²), r from the window's centre (px)."""
+    x = np.arange(width) - (width - 1) / 2.0
+    y = np.arange(height) - (height - 1) / 2.0
+    radius_sq = x[None, :] ** 2 + y[:, None] ** 2
+    corner_sq = ((width - 1) / 2.0) ** 2 + ((height - 1) / 2.0) ** 2
+    ramp = 1.0 + gradient * x[None, :] / max(width - 1, 1)
+    return (ramp * (1.0 - vignetting * radius_sq / corner_sq)).astype(np.float32)
+
+
+def frame_inputs(truth: pd.DataFrame, scene: Scene) -> tuple[np.ndarray, list[FrameInput]]:
+    """Split a truth table into per-frame inputs in the scene camera's pixel coordinates."""
+    origin = np.asarray(scene.window_origin_mm)
+    scale = scene.mm_per_px
+    table = truth.sort_values(["frame", "particle"], kind="stable")
+    frames, starts = np.unique(table.frame.to_numpy(), return_index=True)
+    bounds = [*starts[1:], len(table)]
+    x = (table.x_mm.to_numpy() - origin[0]) / scale - 0.5
+    y = (table.y_mm.to_numpy() - origin[1]) / scale - 0.5
+    vx = table.vx_mm_s.to_numpy() / scale
+    vy = table.vy_mm_s.to_numpy() / scale
+    z = table.z.to_numpy() if (scene.effects.out_of_plane and "z" in table) else None
+    inputs = [
+        FrameInput(x[a:b], y[a:b], vx[a:b], vy[a:b], None if z is None else z[a:b])
+        for a, b in zip(starts, bounds, strict=True)
+    ]
+    return frames, inputs
+
+
+def render_movie(
+    truth: pd.DataFrame,
+    scene: Scene,
+    sink: Callable[[np.ndarray], None],
+    progress: Callable[..., Any] | None = None,
+    workers: int | None = None,
+) -> pd.DataFrame:
+    """Render every frame of a truth table in order into ``sink`` and return the truth with the CRLB.
+
+    Frames are rendered by ``workers`` threads (default: one per core; the kernels release the GIL) and handed to
+    ``sink`` in frame order. The returned table is the truth sorted by frame and particle, with ``x, y`` in the
+    scene camera's pixels and ``crlb_x, crlb_y`` (px) added.
+    """
+    camera = Camera(scene)
+    frames, inputs = frame_inputs(truth, scene)
+    workers = workers or os.cpu_count() or 1
+    bounds_x, bounds_y = [], []
+    with (
+        ThreadPoolExecutor(max_workers=workers) as pool,
+        (progress or NoProgress)(total=len(frames), desc="render") as bar,
+    ):
+
+        def job(index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            expected = camera.expected(inputs[index])
+            return (camera.digitize(expected, int(frames[index])), *camera.crlb(inputs[index], expected))
+
+        pending: deque = deque()
+        for index in range(len(frames)):
+            pending.append(pool.submit(job, index))
+            if len(pending) > 2 * workers:
+                _deliver(pending.popleft(), sink, bounds_x, bounds_y, bar)
+        while pending:
+            _deliver(pending.popleft(), sink, bounds_x, bounds_y, bar)
+    table = truth.sort_values(["frame", "particle"], kind="stable").reset_index(drop=True)
+    table["x"] = np.concatenate([frame.x for frame in inputs])
+    table["y"] = np.concatenate([frame.y for frame in inputs])
+    table["crlb_x"] = np.concatenate(bounds_x)
+    table["crlb_y"] = np.concatenate(bounds_y)
+    return table
+
+
+def _deliver(future: Any, sink: Callable[[np.ndarray], None], bounds_x: list, bounds_y: list, bar: Any) -> None:
+    image, crlb_x, crlb_y = future.result()
+    sink(image)
+    bounds_x.append(crlb_x)
+    bounds_y.append(crlb_y)
+    bar.update(1)

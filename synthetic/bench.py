@@ -1,5 +1,10 @@
 """Benchmarks: what accuracy costs in time, as ratios to an anchor measured in the same run (``grainpipe bench``).
 
+``grainpipe bench render`` measures the camera: frames per second for the paper's 15 mm window at φ = 0.72 with the
+default look and noise, with and without the Cramér–Rao bounds, against the rate at which OpenCV decodes the same
+frames from an uncompressed AVI (the anchor); the cost of each effect; and the supersampling knob's cost (template
+build time) against its accuracy (centroid bias and pixel error against a 32 × 32-sample integral).
+
 ``grainpipe bench simulate`` measures
 
 * the cost of one simulated step of :class:`synthetic.simulate.DrivenLayer` (the bath's kicks through pymunk's batch
@@ -14,15 +19,22 @@ hits the anchor and the measurement alike.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
+import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
+import cv2
 import numpy as np
 
 from pipeline.cli import Command
 from pipeline.errors import InputError
+from synthetic.movie import MovieWriter
+from synthetic.optics import build_templates, look_for
+from synthetic.render import Camera, _composite, _row_spans, render_movie
 from synthetic.scene import Scene, load_scene
 from synthetic.simulate import DrivenLayer, pair_overlaps, simulate, start_layer
 
@@ -132,11 +144,145 @@ def bench_simulate(
     return "\n".join(lines) + "\n"
 
 
+def window_truth(phi: float, frames: int, config: str | None, overrides: Sequence[str]) -> tuple[Scene, Any]:
+    """Truth of the paper's camera window at ``phi`` (simulated in the small cell: the same window, the same density
+    of spheres in it, a fraction of the cost of the paper's cell)."""
+    scene = load_scene(SCENES / "small.toml", config, [*overrides, f"particles.phi={phi}", f"run.frames={frames}"])
+    return scene, simulate(scene).truth
+
+
+def render_rate(truth: Any, scene: Scene, repeats: int, with_crlb: bool) -> float:
+    """Median frames per second of :func:`render_movie` over ``repeats`` runs (templates already built)."""
+    frames = truth.frame.nunique()
+    rates = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        render_movie(truth, scene, lambda image: None, with_crlb=with_crlb)
+        rates.append(frames / (time.perf_counter() - started))
+    return statistics.median(rates)
+
+
+def decode_rate(images: list[np.ndarray], fps: float, repeats: int) -> float:
+    """Median frames per second at which OpenCV decodes ``images`` from an uncompressed AVI."""
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "anchor.avi"
+        with MovieWriter(path, images[0].shape, images[0].dtype, fps) as movie:
+            for image in images:
+                movie.write(image)
+        rates = []
+        for _ in range(repeats):
+            capture = cv2.VideoCapture(str(path))
+            started = time.perf_counter()
+            count = 0
+            while True:
+                ok, _ = capture.read()
+                if not ok:
+                    break
+                count += 1
+            rates.append(count / (time.perf_counter() - started))
+            capture.release()
+    return statistics.median(rates)
+
+
+def bench_render(repeats: int, frames: int, config: str | None = None, overrides: Sequence[str] = ()) -> str:
+    """Run the camera benchmarks and return the report as Markdown tables."""
+    scene, truth = window_truth(0.72, frames, config, overrides)
+    spheres = truth.groupby("frame").size().mean()
+    started = time.perf_counter()
+    Camera(scene)
+    build_s = time.perf_counter() - started
+    images: list[np.ndarray] = []
+    render_movie(truth, scene, images.append, with_crlb=False)
+    anchor = decode_rate(images, scene.camera.fps, repeats)
+    lines = [
+        f"## Rendering the paper window (15 × 15 mm, 512 × 512 px) at φ = 0.72: {spheres:.0f} spheres per frame, "
+        f"{scene.camera.look} look, shot and read noise, 8 bit; {os.cpu_count()} threads; median of {repeats}",
+        "",
+        "| what | frames/s | ratio to raw-AVI decode of the same frames |",
+        "|---|---|---|",
+        f"| raw-AVI decode (anchor) | {anchor:.0f} | 1.00 |",
+    ]
+    for label, with_crlb in (("render, frames only (`--no-crlb`)", False), ("render with the CRLB", True)):
+        rate = render_rate(truth, scene, repeats, with_crlb)
+        lines.append(f"| {label} | {rate:.0f} | {rate / anchor:.2f} |")
+    lines += ["", f"Templates for the look are built once per run: {build_s:.2f} s.", ""]
+    lines += [
+        "## Cost of each effect (frames only, from a noise-free base)",
+        "",
+        "| effect on | frames/s |",
+        "|---|---|",
+    ]
+    base = ["effects.shot_noise=false", "effects.read_noise=false"]
+    for effect in ("none", "shot_noise", "read_noise", "illumination", "background", "motion_blur", "out_of_plane"):
+        if effect == "out_of_plane":
+            scene_k, truth_k = window_truth(0.72, frames, config, [*overrides, *base, "effects.out_of_plane=true"])
+        else:
+            sets = [*base] if effect == "none" else [*base, f"effects.{effect}=true"]
+            scene_k = load_scene(SCENES / "small.toml", config, [*overrides, *sets, "particles.phi=0.72"])
+            truth_k = truth
+        Camera(scene_k)
+        lines.append(f"| {effect} | {render_rate(truth_k, scene_k, repeats, False):.0f} |")
+    lines += [
+        "",
+        "## Supersampling: template build cost against accuracy (disk look, isolated sphere, noise-free)",
+        "",
+        "| samples per pixel and axis | build (s) | max centroid bias (px) | max pixel error (% of peak) |",
+        "|---|---|---|---|",
+    ]
+    for samples in (1, 2, 4, 8):
+        lines.append("| " + " | ".join(supersample_accuracy(scene, samples)) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def supersample_accuracy(scene: Scene, samples: int) -> list[str]:
+    """Build time, centroid bias over 25 random phases and pixel error against a 32² integral at ``samples``."""
+    look = look_for("disk", scene.diameter_px, scene.optics)
+    build_templates.cache_clear()
+    started = time.perf_counter()
+    templates = build_templates(look, samples)
+    build_s = time.perf_counter() - started
+    f, alpha = templates.f[None], templates.alpha[None]
+    spans = _row_spans(alpha > 0)
+    size = 2 * templates.centre + 8
+    rng = np.random.default_rng(0)
+    bias, error = 0.0, 0.0
+    for trial in range(25):
+        x, y = size / 2 + rng.random(), size / 2 + rng.random()
+        image = np.zeros((size, size), dtype=np.float32)
+        _composite(
+            image,
+            np.array([x]),
+            np.array([y]),
+            np.ones(1),
+            np.zeros(1, dtype=np.int64),
+            f,
+            alpha,
+            True,
+            True,
+            templates.phases,
+            templates.centre,
+            spans,
+        )
+        rows, cols = np.indices(image.shape)
+        total = image.sum(dtype=np.float64)
+        bias = max(bias, abs((image * cols).sum() / total - x), abs((image * rows).sum() / total - y))
+        if trial < 3:
+            fine = (np.arange(32) + 0.5) / 32 - 0.5
+            exact = np.empty_like(image)
+            for row in range(size):
+                sy = row + fine[:, None, None]
+                sx = cols[0][None, None, :] + fine[None, :, None]
+                exact[row] = look.profile(np.hypot(sx - x, sy - y))[0].mean(axis=(0, 1))
+            error = max(error, float(np.abs(image - exact).max()))
+    build_templates.cache_clear()
+    return [str(samples), f"{build_s:.2f}", f"{bias:.1e}", f"{100 * error:.3f}"]
+
+
 def _add_bench_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", choices=["simulate"], help="which stage to measure")
+    parser.add_argument("what", choices=["simulate", "render"], help="which stage to measure")
     parser.add_argument("--repeats", type=int, default=5, help="interleaved repeats; medians are reported (default 5)")
     parser.add_argument("--steps", type=int, default=200, help="physics steps per timing (default 200)")
-    parser.add_argument("--frames", type=int, default=84, help="frames recorded per overlap run (default 84)")
+    parser.add_argument("--frames", type=int, default=84, help="frames simulated per run (default 84)")
     parser.add_argument("-o", "--output", metavar="FILE.md", help="also write the report to this file")
 
 
@@ -144,7 +290,10 @@ def _run_bench(args: argparse.Namespace) -> int:
     for name in ("repeats", "steps", "frames"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name}", "must be at least 1")
-    report = bench_simulate(args.repeats, args.steps, args.frames, args.config, args.overrides)
+    if args.what == "render":
+        report = bench_render(args.repeats, args.frames, args.config, args.overrides)
+    else:
+        report = bench_simulate(args.repeats, args.steps, args.frames, args.config, args.overrides)
     print(report, end="")
     if args.output:
         Path(args.output).write_text(report, encoding="utf-8")

@@ -80,6 +80,9 @@ def _add_render_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--codec", default="raw", choices=sorted(AVI_CODECS), help="AVI codec: raw (default) and ffv1 are lossless"
     )
+    parser.add_argument(
+        "--no-crlb", action="store_true", help="skip the Cramér–Rao bounds (about 2.5x faster; truth gets no crlb_*)"
+    )
 
 
 def _lookup(mapping: dict, dotted: str) -> object:
@@ -130,7 +133,13 @@ def _run_render(args: argparse.Namespace) -> int:
     with MovieWriter(
         target, tuple(reversed(scene.camera.sensor_px)), camera_dtype, scene.camera.fps, args.codec, attrs
     ) as movie:
-        rendered = render_movie(truth, scene, movie.write, progress=functools.partial(progress, quiet=args.quiet))
+        rendered = render_movie(
+            truth,
+            scene,
+            movie.write,
+            progress=functools.partial(progress, quiet=args.quiet),
+            with_crlb=not args.no_crlb,
+        )
     kept = {key: value for key, value in run.attrs.items() if not key.startswith(CONFIG_ATTR_PREFIX)}
     kept.update(
         {
@@ -149,11 +158,11 @@ def _run_render(args: argparse.Namespace) -> int:
     write_stage(args.truth, "truth", {"truth": rendered}, attrs=kept, config_toml=scene.to_toml())
     if not args.quiet:
         elapsed = time.perf_counter() - started
-        bound = rendered[["crlb_x", "crlb_y"]].median()
-        print(
-            f"rendered {movie.count} frames ({scene.camera.look} look) to {target} in {elapsed:.1f} s "
-            f"({movie.count / elapsed:.0f} frames/s); median CRLB x {bound.crlb_x:.4f} px, y {bound.crlb_y:.4f} px"
-        )
+        summary = f"rendered {movie.count} frames ({scene.camera.look} look) to {target} in {elapsed:.1f} s"
+        if not args.no_crlb:
+            bound = rendered[["crlb_x", "crlb_y"]].median()
+            summary += f"; median CRLB x {bound.crlb_x:.4f} px, y {bound.crlb_y:.4f} px"
+        print(summary)
     return 0
 
 

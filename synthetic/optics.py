@@ -24,8 +24,8 @@ import numpy as np
 
 PHASES = 16
 """Sub-pixel phases per pixel and axis at which templates are integrated."""
-TAIL = 1e-7
-"""Relative brightness below which a look's tail is cut off."""
+TAIL = 1e-5
+"""Relative brightness below which a look's tail is cut off (0.02 electrons of a 2000-electron sphere)."""
 DERIVATIVE_STEP_PX = 1e-3
 
 

@@ -42,7 +42,7 @@ import pandas as pd
 from scipy.ndimage import gaussian_filter
 
 from pipeline.progress import NoProgress
-from synthetic.optics import Templates, build_templates, look_for
+from synthetic.optics import TAIL, Templates, build_templates, look_for
 from synthetic.scene import Scene
 
 SLOPE_TAIL = 1e-5
@@ -265,24 +265,33 @@ def _fisher(
 
 
 @numba.njit(nogil=True, cache=True, fastmath=True)
-def _digitize(expected, normal, read, shot, gain, quantize, saturate, full_scale, exact_below, out):  # pragma: no cover
-    """Noise (Gaussian limit of shot noise plus read noise), gain, rounding and clipping into ``out``; returns the
-    number of pixels whose mean is below ``exact_below`` (their shot noise must be drawn exactly)."""
+def _digitize(
+    expected, noisy, normal, read, shot, gain, quantize, saturate, full_scale, exact_below, out
+):  # pragma: no cover
+    """Noise (Gaussian limit of shot noise plus read noise) when ``noisy``, gain, rounding and clipping into
+    ``out``; returns the number of pixels whose mean is below ``exact_below`` (their shot noise must be drawn
+    exactly)."""
     height, width = expected.shape
     low = 0
+    read_sq = np.float32(read * read)
+    shot_on = np.float32(1.0 if shot else 0.0)
+    gain32 = np.float32(gain)
+    top = np.float32(full_scale)
+    zero = np.float32(0.0)
+    half = np.float32(0.5)
     for y in range(height):
         for x in range(width):
             mean = expected[y, x]
-            variance = read * read
-            if shot:
-                variance += mean
-                if mean < exact_below:
+            value = mean
+            if noisy:
+                value += np.sqrt(read_sq + shot_on * mean) * normal[y, x]
+                if shot and mean < exact_below:
                     low += 1
-            value = (mean + math.sqrt(variance) * normal[y, x]) * gain
+            value *= gain32
             if quantize:
-                value = math.floor(value + 0.5)
+                value = np.floor(value + half)
             if saturate:
-                value = min(max(value, 0.0), full_scale)
+                value = min(max(value, zero), top)
             out[y, x] = value
     return low
 
@@ -327,7 +336,7 @@ class Camera:
         }
         self.opaque = templates[0].look.opaque
         self.same_f_alpha = camera.look == "disk"
-        tail = np.float32(1e-7)
+        tail = np.float32(TAIL)
         image = (np.abs(self.stack["f"]) > tail) | (np.abs(self.stack["alpha"]) > tail)
         slope = sum(np.abs(self.stack[name]) for name in ("dfdx", "dfdy", "dadx", "dady"))
         slope = slope > SLOPE_TAIL * slope.max()
@@ -444,7 +453,7 @@ class Camera:
         out = np.empty(expected_e.shape, dtype=self.dtype)
         noisy = effects.shot_noise or effects.read_noise
         read = self.scene.optics.read_noise_e if effects.read_noise else 0.0
-        normal = np.zeros(expected_e.shape, dtype=np.float32)
+        normal = np.empty(expected_e.shape if noisy else (1, 1), dtype=np.float32)
         rng = None
         if noisy:
             rng = np.random.default_rng([self.scene.seed, 2, frame_index])
@@ -452,6 +461,7 @@ class Camera:
             cv2.randn(normal, 0.0, 1.0)
         low = _digitize(
             expected_e,
+            noisy,
             normal,
             read,
             effects.shot_noise,
@@ -566,12 +576,13 @@ def render_movie(
     sink: Callable[[np.ndarray], None],
     progress: Callable[..., Any] | None = None,
     workers: int | None = None,
+    with_crlb: bool = True,
 ) -> pd.DataFrame:
     """Render every frame of a truth table in order into ``sink`` and return the truth with the CRLB.
 
     Frames are rendered by ``workers`` threads (default: one per core; the kernels release the GIL) and handed to
     ``sink`` in frame order. The returned table is the truth sorted by frame and particle, with ``x, y`` in the
-    scene camera's pixels and ``crlb_x, crlb_y`` (px) added.
+    scene camera's pixels and, unless ``with_crlb`` is false, ``crlb_x, crlb_y`` (px) added.
     """
     camera = Camera(scene)
     frames, inputs = frame_inputs(truth, scene)
@@ -582,9 +593,12 @@ def render_movie(
         (progress or NoProgress)(total=len(frames), desc="render") as bar,
     ):
 
-        def job(index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        def job(index: int) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
             expected = camera.expected(inputs[index])
-            return (camera.digitize(expected, int(frames[index])), *camera.crlb(inputs[index], expected))
+            image = camera.digitize(expected, int(frames[index]))
+            if not with_crlb:
+                return image, None, None
+            return (image, *camera.crlb(inputs[index], expected))
 
         pending: deque = deque()
         for index in range(len(frames)):
@@ -593,11 +607,13 @@ def render_movie(
                 _deliver(pending.popleft(), sink, bounds_x, bounds_y, bar)
         while pending:
             _deliver(pending.popleft(), sink, bounds_x, bounds_y, bar)
-    table = truth.sort_values(["frame", "particle"], kind="stable").reset_index(drop=True)
+    table = truth.drop(columns=["crlb_x", "crlb_y"], errors="ignore")
+    table = table.sort_values(["frame", "particle"], kind="stable").reset_index(drop=True)
     table["x"] = np.concatenate([frame.x for frame in inputs])
     table["y"] = np.concatenate([frame.y for frame in inputs])
-    table["crlb_x"] = np.concatenate(bounds_x)
-    table["crlb_y"] = np.concatenate(bounds_y)
+    if with_crlb:
+        table["crlb_x"] = np.concatenate(bounds_x)
+        table["crlb_y"] = np.concatenate(bounds_y)
     return table
 
 

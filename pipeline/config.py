@@ -17,7 +17,7 @@ import os
 import sys
 import types
 import typing
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
@@ -46,6 +46,14 @@ def bounded(
     The bounds apply to a number or to every element of a tuple of numbers.
     """
     return dataclasses.field(metadata={"gt": gt, "ge": ge, "lt": lt, "le": le, "doc": doc})
+
+
+def parse_toml(text: str, source: str | os.PathLike[str]) -> dict[str, Any]:
+    """Parse TOML text kept in a file (a run file's recorded configuration), naming ``source`` on error."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise InputError(source, f"holds a configuration that is not valid TOML ({error})") from None
 
 
 def read_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
@@ -281,13 +289,3 @@ def _toml_value(value: Any) -> str:
     if isinstance(value, Sequence):
         return "[" + ", ".join(_toml_value(item) for item in value) + "]"
     raise TypeError(f"cannot write {type(value).__name__} as TOML")
-
-
-def iter_fields(config: Any, prefix: str = "") -> Iterator[tuple[str, Any]]:
-    """Every leaf of a configuration dataclass as ``(dotted key, value)``, in declaration order."""
-    for field in dataclasses.fields(config):
-        value = getattr(config, field.name)
-        if dataclasses.is_dataclass(value):
-            yield from iter_fields(value, prefix + field.name + ".")
-        else:
-            yield prefix + field.name, value

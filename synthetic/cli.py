@@ -8,7 +8,7 @@ import functools
 import time
 
 from pipeline.cli import Command, output_path
-from pipeline.config import build, merge, parse_overrides, read_toml, to_mapping
+from pipeline.config import build, merge, parse_overrides, parse_toml, read_toml, to_mapping
 from pipeline.errors import InputError
 from pipeline.progress import progress
 from pipeline.store import CONFIG_ATTR_PREFIX, file_fingerprint, open_run, write_stage
@@ -103,9 +103,7 @@ def render_scene(truth_path: str, config: str | None, overrides: list[str]) -> S
     run = open_run(truth_path)
     if not run.has_table("truth") or run.config("truth") is None:
         raise InputError(truth_path, "has no ground truth to render (write one with grainpipe simulate)")
-    import tomllib
-
-    recorded = tomllib.loads(run.config("truth"))
+    recorded = parse_toml(run.config("truth"), truth_path)
     changes = merge(read_toml(config) if config else {}, parse_overrides(overrides))
     scene = build(Scene, merge(recorded, changes), source=truth_path)
     final = to_mapping(scene)

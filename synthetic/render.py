@@ -21,14 +21,16 @@ information of sphere i's centre is I_ab = Σ_k (∂μ_k/∂θ_a)(∂μ_k/∂θ_
 (2010)), and crlb_x = √[I⁻¹]_xx. The derivative is that of the sphere's own term, L (A ∂f/∂θ − B ∂α/∂θ),
 averaged over the exposure; a sphere that another covers in projection is treated as if uncovered.
 
-Randomness: frame n's noise comes from ``numpy.random.default_rng([seed, 2, n])`` and the plate texture from
-``default_rng([seed, 1])``, so the same seed gives identical frames whatever the order or thread that renders them.
+Randomness: frame n's noise comes from ``numpy.random.SeedSequence([seed, 2, n])`` (see :meth:`Camera.digitize`) and
+the plate texture from ``default_rng([seed, 1])``, so the same seed gives identical frames whatever the order or
+thread that renders them.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import threading
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -345,6 +347,7 @@ class Camera:
         self.plate = self._plate()
         self.light = self._light()
         self.exposure_instants = self._instants()
+        self._buffers = threading.local()
 
     @staticmethod
     def output_dtype(scene: Scene) -> np.dtype:
@@ -401,13 +404,24 @@ class Camera:
             kinds = np.abs(relative[:, None] - heights[None, :]).argmin(axis=1)
         return order, amps, kinds
 
-    def expected(self, frame: FrameInput) -> np.ndarray:
-        """The noise-free image μ in photo-electrons (float32, height × width)."""
+    def _scratch(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        """A float32 buffer private to the calling thread, reused from frame to frame (fresh pages cost time)."""
+        buffers = self._buffers.__dict__
+        if name not in buffers or buffers[name].shape != shape:
+            buffers[name] = np.empty(shape, dtype=np.float32)
+        return buffers[name]
+
+    def expected(self, frame: FrameInput, out: np.ndarray | None = None) -> np.ndarray:
+        """The noise-free image μ in photo-electrons (float32, height × width), written into ``out`` if given."""
         order, amps, kinds = self._spheres(frame)
         instants = self.exposure_instants
         total = None
-        for instant in instants:
-            layer = self.plate.copy()
+        for index, instant in enumerate(instants):
+            if index == 0 and out is not None:
+                layer = out
+                layer[...] = self.plate
+            else:
+                layer = self.plate.copy()
             _composite(
                 layer,
                 (frame.x + frame.vx * instant)[order],
@@ -446,18 +460,17 @@ class Camera:
         """One recorded frame: noise on μ, gain, rounding and clipping for the effects that are on.
 
         The pixels' normal deviates come from OpenCV's generator (``cv2.randn``, a quarter of the cost of numpy's
-        here), seeded for each frame from ``numpy.random.default_rng([seed, 2, frame])``; the exact Poisson draws
-        below :data:`POISSON_EXACT_BELOW_E` come from that numpy generator itself.
+        here), seeded for each frame from ``numpy.random.SeedSequence([seed, 2, frame])``; the exact Poisson draws
+        below :data:`POISSON_EXACT_BELOW_E` come from ``numpy.random.default_rng`` of that sequence.
         """
         effects = self.scene.effects
         out = np.empty(expected_e.shape, dtype=self.dtype)
         noisy = effects.shot_noise or effects.read_noise
         read = self.scene.optics.read_noise_e if effects.read_noise else 0.0
-        normal = np.empty(expected_e.shape if noisy else (1, 1), dtype=np.float32)
-        rng = None
+        normal = self._scratch("normal", expected_e.shape if noisy else (1, 1))
+        stream = np.random.SeedSequence([self.scene.seed, 2, frame_index])
         if noisy:
-            rng = np.random.default_rng([self.scene.seed, 2, frame_index])
-            cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
+            cv2.setRNGSeed(int(stream.generate_state(1)[0] & 0x7FFFFFFF))
             cv2.randn(normal, 0.0, 1.0)
         low = _digitize(
             expected_e,
@@ -474,6 +487,7 @@ class Camera:
         )
         if low:
             exact = expected_e < POISSON_EXACT_BELOW_E
+            rng = np.random.default_rng(stream)
             value = (rng.poisson(expected_e[exact]) + read * normal[exact]) * self.gain
             if effects.quantization:
                 value = np.floor(value + 0.5)
@@ -594,7 +608,7 @@ def render_movie(
     ):
 
         def job(index: int) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-            expected = camera.expected(inputs[index])
+            expected = camera.expected(inputs[index], out=camera._scratch("expected", camera.plate.shape))
             image = camera.digitize(expected, int(frames[index]))
             if not with_crlb:
                 return image, None, None

@@ -1,0 +1,297 @@
+"""Movie readers: frames one at a time, as 2-D grey arrays, with memory independent of the movie's length.
+
+Formats, by extension (a folder is an image sequence):
+
+* ``.avi .mp4 .mov .mkv``: OpenCV (FFmpeg); colour frames are converted to grey (ITU-R BT.601 weights).
+* ``.tif .tiff``: multi-page TIFF through tifffile, 8- or 16-bit, one page per frame.
+* ``.h5 .hdf5``: an HDF5 frame stack, the dataset ``frames`` (frames × height × width) or the file's only 3-D
+  dataset.
+* a folder of numbered ``.png .tif .tiff .bmp`` images, in natural order (``img2.png`` before ``img10.png``).
+
+:func:`open_movie` checks that the file can be read and knows its frame count before any frame is used; iterating a
+reader yields ``(index, frame)``. A file that breaks part-way (a truncated or corrupt movie) raises
+:class:`MovieBroken` after the last good frame, naming the frame where it broke, so that the frames before it are not
+lost to the caller.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+import tifffile
+
+from pipeline.errors import InputError
+
+VIDEO_SUFFIXES = (".avi", ".mp4", ".mov", ".mkv")
+TIFF_SUFFIXES = (".tif", ".tiff")
+HDF5_SUFFIXES = (".h5", ".hdf5")
+IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp")
+
+
+class MovieBroken(InputError):
+    """A movie that stops being readable at frame ``frame``; frames before it were delivered."""
+
+    def __init__(self, source: str | os.PathLike[str], frame: int, problem: str) -> None:
+        self.frame = frame
+        super().__init__(source, f"{problem} at frame {frame} ({frame} frames read before it)")
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Which frames (``start`` ≤ index < ``stop``) and which region (rows, columns; None for all) to read."""
+
+    start: int = 0
+    stop: int | None = None
+    rows: tuple[int, int] | None = None
+    columns: tuple[int, int] | None = None
+
+
+def parse_frames(text: str | None) -> tuple[int, int | None]:
+    """A ``--frames A:B`` range (either end may be left out) as (start, stop).
+
+    Examples
+    --------
+    >>> parse_frames("10:20"), parse_frames(":5"), parse_frames("3:"), parse_frames(None)
+    ((10, 20), (0, 5), (3, None), (0, None))
+    """
+    if text is None:
+        return 0, None
+    match = re.fullmatch(r"\s*(\d*)\s*:\s*(\d*)\s*", text)
+    if not match:
+        raise InputError("--frames", f"'{text}' is not a range A:B of frame indices")
+    start = int(match.group(1)) if match.group(1) else 0
+    stop = int(match.group(2)) if match.group(2) else None
+    if stop is not None and stop <= start:
+        raise InputError("--frames", f"'{text}' selects no frame (the end must come after the start)")
+    return start, stop
+
+
+class MovieReader(ABC):
+    """A movie opened for reading. Iterate it for ``(index, frame)``; ``len()`` is the number of frames selected.
+
+    Attributes
+    ----------
+    path, frame_count, shape, dtype, colour
+        The file, its total number of frames, the selected region's (height, width), the pixel type, and whether the
+        file stores colour (converted to grey on reading).
+    """
+
+    def __init__(self, path: Path, frame_count: int, shape: tuple[int, int], dtype: np.dtype, colour: bool) -> None:
+        self.path = path
+        self.frame_count = frame_count
+        self.full_shape = shape
+        self.dtype = np.dtype(dtype)
+        self.colour = colour
+        self.selection = Selection()
+        self._resources: list = []
+
+    def select(self, selection: Selection) -> MovieReader:
+        """Restrict reading to a frame range and region; out-of-range requests are errors naming the file."""
+        stop = self.frame_count if selection.stop is None else selection.stop
+        if selection.start >= self.frame_count:
+            raise InputError(self.path, f"has {self.frame_count} frames; the range starts at frame {selection.start}")
+        if stop > self.frame_count:
+            raise InputError(self.path, f"has {self.frame_count} frames; the range ends at frame {stop}")
+        height, width = self.full_shape
+        for name, span, size in (("rows", selection.rows, height), ("columns", selection.columns, width)):
+            if span is not None and not (0 <= span[0] < span[1] <= size):
+                raise InputError(self.path, f"region {name} {span[0]}:{span[1]} is outside the frame (0:{size})")
+        self.selection = Selection(selection.start, stop, selection.rows, selection.columns)
+        return self
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        rows = self.selection.rows or (0, self.full_shape[0])
+        columns = self.selection.columns or (0, self.full_shape[1])
+        return rows[1] - rows[0], columns[1] - columns[0]
+
+    def __len__(self) -> int:
+        stop = self.frame_count if self.selection.stop is None else self.selection.stop
+        return stop - self.selection.start
+
+    def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
+        rows = slice(*self.selection.rows) if self.selection.rows else slice(None)
+        columns = slice(*self.selection.columns) if self.selection.columns else slice(None)
+        for index, frame in self._frames(self.selection.start, self.selection.stop or self.frame_count):
+            yield index, frame[rows, columns]
+
+    @abstractmethod
+    def _frames(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
+        """Frames ``start`` ≤ index < ``stop`` of the whole frame, grey."""
+
+    def close(self) -> None:
+        """Release the files the reader keeps open (TIFF and HDF5 keep theirs between frames)."""
+        while self._resources:
+            self._resources.pop().close()
+
+    def __enter__(self) -> MovieReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _grey(frame: np.ndarray, order: str = "bgr") -> np.ndarray:
+    """Grey from colour with the BT.601 weights 0.299 R + 0.587 G + 0.114 B; ``order`` is the channel order
+    (OpenCV decodes BGR, TIFF stores RGB)."""
+    if frame.ndim == 2:
+        return frame
+    alpha = frame.shape[2] == 4
+    code = {
+        ("bgr", False): cv2.COLOR_BGR2GRAY,
+        ("bgr", True): cv2.COLOR_BGRA2GRAY,
+        ("rgb", False): cv2.COLOR_RGB2GRAY,
+        ("rgb", True): cv2.COLOR_RGBA2GRAY,
+    }[(order, alpha)]
+    return cv2.cvtColor(frame, code)
+
+
+class _VideoReader(MovieReader):
+    def __init__(self, path: Path) -> None:
+        capture = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+        if not capture.isOpened():
+            raise InputError(path, "is not a video OpenCV can open (corrupt, empty or not a movie)")
+        count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
+        ok, first = capture.read()
+        capture.release()
+        if not ok or first is None:
+            raise InputError(path, "holds no readable frame")
+        if count <= 0:
+            raise InputError(path, "does not state its number of frames")
+        colour = first.ndim == 3 and not (
+            np.array_equal(first[..., 0], first[..., 1]) and np.array_equal(first[..., 1], first[..., 2])
+        )
+        super().__init__(path, count, first.shape[:2], first.dtype, colour)
+
+    def _frames(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
+        capture = cv2.VideoCapture(str(self.path), cv2.CAP_FFMPEG)
+        try:
+            if start:
+                capture.set(cv2.CAP_PROP_POS_FRAMES, start)
+            for index in range(start, stop):
+                ok, frame = capture.read()
+                if not ok or frame is None:
+                    raise MovieBroken(self.path, index, "the movie ends or is corrupt")
+                yield index, _grey(frame) if self.colour or frame.ndim == 3 else frame
+        finally:
+            capture.release()
+
+
+class _TiffReader(MovieReader):
+    def __init__(self, path: Path) -> None:
+        try:
+            self._tiff = tifffile.TiffFile(path)
+        except (tifffile.TiffFileError, ValueError, OSError) as error:
+            raise InputError(path, f"is not a readable TIFF ({error})") from None
+        try:
+            first = self._tiff.pages[0]
+            shape, dtype = first.shape, first.dtype
+            count = len(self._tiff.pages)
+        except (tifffile.TiffFileError, ValueError, IndexError, OSError) as error:
+            self._tiff.close()
+            raise InputError(path, f"is not a readable TIFF ({error})") from None
+        colour = len(shape) == 3
+        if len(shape) not in (2, 3) or dtype not in (np.uint8, np.uint16, np.float32):
+            self._tiff.close()
+            raise InputError(path, f"holds {dtype} pages of shape {shape}; frames must be 8- or 16-bit grey or RGB")
+        super().__init__(path, count, shape[:2], dtype, colour)
+        self._resources.append(self._tiff)
+
+    def _frames(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
+        for index in range(start, stop):
+            try:
+                frame = self._tiff.pages[index].asarray()
+            except Exception as error:  # tifffile raises many types for damaged pages
+                raise MovieBroken(self.path, index, f"the page cannot be read ({type(error).__name__})") from None
+            yield index, _grey(frame, "rgb") if frame.ndim == 3 else frame
+
+
+class _Hdf5Reader(MovieReader):
+    def __init__(self, path: Path) -> None:
+        try:
+            self._file = h5py.File(path, "r")
+        except OSError:
+            raise InputError(path, "is not a readable HDF5 file") from None
+        stacks = [name for name, item in self._file.items() if isinstance(item, h5py.Dataset) and item.ndim == 3]
+        name = "frames" if "frames" in stacks else (stacks[0] if len(stacks) == 1 else None)
+        if name is None:
+            self._file.close()
+            raise InputError(path, "has no frame stack (a 3-D dataset named 'frames', or a single 3-D dataset)")
+        self._frames_set = self._file[name]
+        count, height, width = self._frames_set.shape
+        super().__init__(path, count, (height, width), self._frames_set.dtype, False)
+        self._resources.append(self._file)
+
+    def _frames(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
+        for index in range(start, stop):
+            try:
+                frame = self._frames_set[index]
+            except OSError:
+                raise MovieBroken(self.path, index, "the frame cannot be read") from None
+            yield index, frame
+
+
+def _natural_key(path: Path) -> list[object]:
+    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", path.name)]
+
+
+class _FolderReader(MovieReader):
+    def __init__(self, path: Path) -> None:
+        self._files = sorted((p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_natural_key)
+        if not self._files:
+            raise InputError(path, f"is a folder with no {'/'.join(IMAGE_SUFFIXES)} images")
+        first = self._read(self._files[0], 0)
+        super().__init__(path, len(self._files), first.shape[:2], first.dtype, first.ndim == 3)
+
+    def _read(self, file: Path, index: int) -> np.ndarray:
+        frame = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
+        if frame is None:
+            raise MovieBroken(self.path, index, f"image {file.name} cannot be read")
+        return frame
+
+    def _frames(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
+        for index in range(start, stop):
+            frame = self._read(self._files[index], index)
+            frame = _grey(frame) if frame.ndim == 3 else frame
+            if frame.shape != self.full_shape:
+                raise MovieBroken(self.path, index, f"image {self._files[index].name} has another size")
+            yield index, frame
+
+
+def open_movie(path: str | os.PathLike[str], selection: Selection | None = None) -> MovieReader:
+    """Open a movie for streaming; see the module's docstring for the formats.
+
+    Raises
+    ------
+    InputError
+        For a missing, empty or unreadable file, an unknown format, or a selection outside the movie.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(path, "no such file or folder")
+    if path.is_dir():
+        reader: MovieReader = _FolderReader(path)
+    else:
+        if path.stat().st_size == 0:
+            raise InputError(path, "is empty (0 bytes)")
+        suffix = path.suffix.lower()
+        if suffix in VIDEO_SUFFIXES:
+            reader = _VideoReader(path)
+        elif suffix in TIFF_SUFFIXES:
+            reader = _TiffReader(path)
+        elif suffix in HDF5_SUFFIXES:
+            reader = _Hdf5Reader(path)
+        else:
+            known = ", ".join((*VIDEO_SUFFIXES, *TIFF_SUFFIXES, *HDF5_SUFFIXES))
+            raise InputError(path, f"is not a movie format grainpipe reads ({known}, or a folder of images)")
+    if reader.frame_count == 0:
+        raise InputError(path, "holds no frames")
+    return reader.select(selection or Selection())

@@ -1,0 +1,137 @@
+"""Movie readers: every format read back exactly, streaming, frame ranges and regions, and broken files."""
+
+from __future__ import annotations
+
+import re
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+import tifffile
+
+from pipeline.errors import InputError
+from pipeline.readers import MovieBroken, Selection, open_movie, parse_frames
+from synthetic.movie import MovieWriter
+
+
+def frames(count=6, shape=(48, 64), dtype=np.uint8, seed=0):
+    rng = np.random.default_rng(seed)
+    top = np.iinfo(dtype).max if np.issubdtype(dtype, np.integer) else 1.0
+    return [rng.integers(0, top, shape, endpoint=True).astype(dtype) for _ in range(count)]
+
+
+def read_all(path, selection=None):
+    with open_movie(path, selection) as movie:
+        return [frame for _, frame in movie]
+
+
+@pytest.mark.parametrize(
+    ("suffix", "dtype"),
+    [(".avi", np.uint8), (".tif", np.uint8), (".tif", np.uint16), (".h5", np.uint16), (".h5", np.float32)],
+)
+def test_written_movies_read_back_exactly(tmp_path, suffix, dtype):
+    path = tmp_path / f"movie{suffix}"
+    images = frames(dtype=dtype)
+    with MovieWriter(path, images[0].shape, dtype, 840.0) as movie:
+        for image in images:
+            movie.write(image)
+    with open_movie(path) as movie:
+        assert len(movie) == 6 and movie.shape == (48, 64) and movie.dtype == dtype and not movie.colour
+        got = list(movie)
+    assert [index for index, _ in got] == list(range(6))
+    assert all(np.array_equal(a, b) for (_, a), b in zip(got, images, strict=True))
+
+
+def test_folder_of_images_in_natural_order(tmp_path):
+    images = frames(count=12, dtype=np.uint16)
+    for index, image in enumerate(images):
+        cv2.imwrite(str(tmp_path / f"img{index}.png"), image)
+    (tmp_path / "notes.txt").write_text("not an image")
+    got = read_all(tmp_path)
+    assert len(got) == 12 and all(np.array_equal(a, b) for a, b in zip(got, images, strict=True))
+
+
+def test_colour_is_converted_to_grey_with_a_note(tmp_path):
+    path = tmp_path / "colour.tif"
+    rgb = np.zeros((2, 16, 16, 3), dtype=np.uint8)
+    rgb[..., 0] = 200  # pure red
+    tifffile.imwrite(path, rgb, photometric="rgb")
+    with open_movie(path) as movie:
+        assert movie.colour
+        _, frame = next(iter(movie))
+    assert frame.shape == (16, 16) and frame.dtype == np.uint8
+    assert frame.min() == frame.max() == round(0.299 * 200)  # BT.601 luma of red
+
+
+def test_frame_range_and_region(tmp_path):
+    path = tmp_path / "movie.h5"
+    images = frames(count=10)
+    with h5py.File(path, "w") as handle:
+        handle["frames"] = np.stack(images)
+    selection = Selection(start=3, stop=7, rows=(10, 20), columns=(5, 45))
+    with open_movie(path, selection) as movie:
+        assert len(movie) == 4 and movie.shape == (10, 40)
+        got = list(movie)
+    assert [index for index, _ in got] == [3, 4, 5, 6]
+    assert np.array_equal(got[0][1], images[3][10:20, 5:45])
+    assert parse_frames("2:9") == (2, 9)
+    with pytest.raises(InputError, match="selects no frame"):
+        parse_frames("5:5")
+    with pytest.raises(InputError, match="has 10 frames; the range ends at frame 12"):
+        open_movie(path, Selection(start=0, stop=12))
+    with pytest.raises(InputError, match="has 10 frames; the range starts at frame 10"):
+        open_movie(path, Selection(start=10))
+    with pytest.raises(InputError, match="region rows 40:60 is outside the frame"):
+        open_movie(path, Selection(rows=(40, 60)))
+
+
+def test_truncated_avi_reports_the_frame_where_it_breaks_after_delivering_the_rest(tmp_path):
+    path = tmp_path / "movie.avi"
+    images = frames(count=20, shape=(64, 64))
+    with MovieWriter(path, images[0].shape, np.uint8, 840.0) as movie:
+        for image in images:
+            movie.write(image)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    delivered = []
+    with pytest.raises(MovieBroken) as broken, open_movie(path) as movie:
+        for index, frame in movie:
+            delivered.append(index)
+            assert np.array_equal(frame, images[index])
+    assert 0 < broken.value.frame < 20 and delivered == list(range(broken.value.frame))
+    assert f"at frame {broken.value.frame}" in str(broken.value) and str(path) in str(broken.value)
+
+
+@pytest.mark.parametrize(
+    ("name", "content", "message"),
+    [
+        ("empty.avi", b"", "is empty (0 bytes)"),
+        ("text.avi", b"this is not a movie\n" * 50, "is not a video OpenCV can open"),
+        ("text.tif", b"this is not a tiff\n" * 50, "is not a readable TIFF"),
+        ("text.h5", b"this is not hdf5\n" * 50, "is not a readable HDF5 file"),
+        ("movie.xyz", b"data", "is not a movie format grainpipe reads"),
+    ],
+)
+def test_bad_files_are_named_with_their_problem(tmp_path, name, content, message):
+    path = tmp_path / name
+    path.write_bytes(content)
+    with pytest.raises(InputError, match=re.escape(message)) as caught:
+        open_movie(path)
+    assert str(caught.value).startswith(str(path))
+
+
+def test_missing_file_empty_folder_and_stack_without_frames(tmp_path):
+    with pytest.raises(InputError, match="no such file"):
+        open_movie(tmp_path / "none.avi")
+    with pytest.raises(InputError, match="folder with no"):
+        open_movie(tmp_path)
+    path = tmp_path / "stack.h5"
+    with h5py.File(path, "w") as handle:
+        handle["frames"] = np.zeros((0, 8, 8), dtype=np.uint8)
+    with pytest.raises(InputError, match="holds no frames"):
+        open_movie(path)
+    with h5py.File(path, "w") as handle:
+        handle["table"] = np.zeros(5)
+    with pytest.raises(InputError, match="has no frame stack"):
+        open_movie(path)

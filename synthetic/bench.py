@@ -34,7 +34,7 @@ from pipeline.cli import Command
 from pipeline.errors import InputError
 from synthetic.movie import MovieWriter
 from synthetic.optics import build_templates, look_for
-from synthetic.render import Camera, _composite, _row_spans, render_movie
+from synthetic.render import Camera, draw_sphere, render_movie
 from synthetic.scene import Scene, load_scene
 from synthetic.simulate import DrivenLayer, pair_overlaps, simulate, start_layer
 
@@ -241,28 +241,12 @@ def supersample_accuracy(scene: Scene, samples: int) -> list[str]:
     started = time.perf_counter()
     templates = build_templates(look, samples)
     build_s = time.perf_counter() - started
-    f, alpha = templates.f[None], templates.alpha[None]
-    spans = _row_spans(alpha > 0)
     size = 2 * templates.centre + 8
     rng = np.random.default_rng(0)
     bias, error = 0.0, 0.0
     for trial in range(25):
         x, y = size / 2 + rng.random(), size / 2 + rng.random()
-        image = np.zeros((size, size), dtype=np.float32)
-        _composite(
-            image,
-            np.array([x]),
-            np.array([y]),
-            np.ones(1),
-            np.zeros(1, dtype=np.int64),
-            f,
-            alpha,
-            True,
-            True,
-            templates.phases,
-            templates.centre,
-            spans,
-        )
+        image = draw_sphere(templates, x, y, (size, size))
         rows, cols = np.indices(image.shape)
         total = image.sum(dtype=np.float64)
         bias = max(bias, abs((image * cols).sum() / total - x), abs((image * rows).sum() / total - y))

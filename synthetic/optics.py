@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-PHASES = 16
+PHASES = 8
 """Sub-pixel phases per pixel and axis at which templates are integrated."""
 TAIL = 1e-5
 """Relative brightness below which a look's tail is cut off (0.02 electrons of a 2000-electron sphere)."""

@@ -74,9 +74,10 @@ def _lerp(table, k, b, a, row, col, w00, w01, w10, w11):  # pragma: no cover - c
 
 
 @numba.njit(nogil=True, cache=True, fastmath=True)
-def _composite(out, xs, ys, amps, kinds, f, alpha, opaque, same, phases, centre, spans):  # pragma: no cover
+def _composite(out, xs, ys, amps, kinds, f, alpha, opaque, same, phases, centre, spans, solid):  # pragma: no cover
     """Composite spheres into ``out`` in the given order: out ← out (1 − α) + A f (α = 0 when not opaque; f is
-    not read when ``same``, f = α)."""
+    not read when ``same``, f = α). Where ``same`` and a row's ``solid`` columns [lo, hi) have α = 1 at every
+    phase, the pixel is simply A."""
     height, width = out.shape
     size = f.shape[-1]
     for n in range(xs.shape[0]):
@@ -96,12 +97,22 @@ def _composite(out, xs, ys, amps, kinds, f, alpha, opaque, same, phases, centre,
             y = top + row
             if y < 0 or y >= height:
                 continue
-            for col in range(max(spans[row, 0], -left), min(spans[row, 1], width - left)):
-                x = left + col
-                if same:
+            lo = max(spans[row, 0], -left)
+            hi = min(spans[row, 1], width - left)
+            if same:
+                inner_lo = min(max(solid[row, 0], lo), hi)
+                inner_hi = max(min(solid[row, 1], hi), inner_lo)
+                for col in range(lo, inner_lo):
                     cover = _lerp(alpha, k, b, a, row, col, w00, w01, w10, w11)
-                    out[y, x] = out[y, x] * (one - cover) + amp * cover
-                    continue
+                    out[y, left + col] = out[y, left + col] * (one - cover) + amp * cover
+                for col in range(inner_lo, inner_hi):
+                    out[y, left + col] = amp
+                for col in range(inner_hi, hi):
+                    cover = _lerp(alpha, k, b, a, row, col, w00, w01, w10, w11)
+                    out[y, left + col] = out[y, left + col] * (one - cover) + amp * cover
+                continue
+            for col in range(lo, hi):
+                x = left + col
                 value = amp * _lerp(f, k, b, a, row, col, w00, w01, w10, w11)
                 if opaque:
                     out[y, x] = out[y, x] * (one - _lerp(alpha, k, b, a, row, col, w00, w01, w10, w11)) + value
@@ -343,6 +354,7 @@ class Camera:
         slope = sum(np.abs(self.stack[name]) for name in ("dfdx", "dfdy", "dadx", "dady"))
         slope = slope > SLOPE_TAIL * slope.max()
         self.image_spans = _row_spans(image)
+        self.solid_spans = _solid_spans(self.stack["alpha"] >= np.float32(1.0 - TAIL))
         self.slope_spans = _row_spans(slope, segments=2)
         self.plate = self._plate()
         self.light = self._light()
@@ -435,6 +447,7 @@ class Camera:
                 self.templates.phases,
                 self.templates.centre,
                 self.image_spans,
+                self.solid_spans,
             )
             total = layer if total is None else total + layer
         if len(instants) > 1:
@@ -552,6 +565,44 @@ def _row_spans(mask: np.ndarray, segments: int = 1) -> np.ndarray:
             spans[row] = columns[0], columns[widest] + 1, columns[widest + 1], columns[-1] + 1
         else:
             spans[row, :2] = columns[0], columns[-1] + 1
+    return spans
+
+
+def draw_sphere(templates: Templates, x: float, y: float, shape: tuple[int, int]) -> np.ndarray:
+    """One sphere of unit peak at (x, y) px on a black image of ``shape``, drawn by the renderer's own kernel."""
+    f, alpha = templates.f[None], templates.alpha[None]
+    image = np.zeros(shape, dtype=np.float32)
+    tail = np.float32(TAIL)
+    _composite(
+        image,
+        np.array([x]),
+        np.array([y]),
+        np.ones(1),
+        np.zeros(1, dtype=np.int64),
+        f,
+        alpha,
+        templates.look.opaque,
+        templates.look.kind == "disk",
+        templates.phases,
+        templates.centre,
+        _row_spans((np.abs(f) > tail) | (np.abs(alpha) > tail)),
+        _solid_spans(alpha >= np.float32(1.0 - TAIL)),
+    )
+    return image
+
+
+def _solid_spans(mask: np.ndarray) -> np.ndarray:
+    """For each row, the widest run of columns [lo, hi) where ``mask`` holds for every template (lo = hi = 0 when
+    there is none); shape (rows, 2)."""
+    patch = mask.reshape(-1, *mask.shape[-2:]).all(axis=0)
+    spans = np.zeros((patch.shape[0], 2), dtype=np.int64)
+    for row, values in enumerate(patch):
+        padded = np.concatenate([[False], values, [False]]).astype(np.int8)
+        starts = np.flatnonzero(np.diff(padded) == 1)
+        ends = np.flatnonzero(np.diff(padded) == -1)
+        if len(starts):
+            widest = np.argmax(ends - starts)
+            spans[row] = starts[widest], ends[widest]
     return spans
 
 

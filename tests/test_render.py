@@ -50,23 +50,8 @@ def test_templates_match_the_pixel_area_integral():
         "disk", radius_px=8.0, edge_width_px=1.0, sigma_px=1.0, ring_radius_px=0.0, highlight_width_px=1.0, diffuse=0.3
     )
     templates = build_templates(look, 8)
-    f, alpha = templates.f[None], templates.alpha[None]
     x, y = 30.37, 40.81
-    image = np.zeros((60, 60), dtype=np.float32)
-    render._composite(
-        image,
-        np.array([x]),
-        np.array([y]),
-        np.ones(1),
-        np.zeros(1, dtype=np.int64),
-        f,
-        alpha,
-        True,
-        True,
-        templates.phases,
-        templates.centre,
-        render._row_spans(alpha > 0),
-    )
+    image = render.draw_sphere(templates, x, y, (60, 60))
     fine = (np.arange(32) + 0.5) / 32 - 0.5
     rows, cols = np.indices((60, 60))
     sy = rows[..., None, None] + fine[:, None]

@@ -19,7 +19,8 @@ clips to [0, 2^bits − 1] (``saturation``).
 Cramér–Rao bound: with pixel variance v_k (in DN²: g²(μ_k + σ_r²) + 1/12 for the effects that are on), the Fisher
 information of sphere i's centre is I_ab = Σ_k (∂μ_k/∂θ_a)(∂μ_k/∂θ_b)/v_k (Mortensen et al., Nat. Methods 7, 377
 (2010)), and crlb_x = √[I⁻¹]_xx. The derivative is that of the sphere's own term, L (A ∂f/∂θ − B ∂α/∂θ),
-averaged over the exposure; a sphere that another covers in projection is treated as if uncovered.
+averaged over the exposure; a sphere that another covers in projection is treated as if uncovered, and pixels
+clipped by saturation are counted as if they were not (both make the bound optimistic where they occur).
 
 Randomness: frame n's noise comes from ``numpy.random.SeedSequence([seed, 2, n])`` (see :meth:`Camera.digitize`) and
 the plate texture from ``default_rng([seed, 1])``, so the same seed gives identical frames whatever the order or

@@ -188,3 +188,27 @@ def test_granular_temperature_definition():
     temperature, mean = granular_temperature(velocities)
     assert mean == pytest.approx([1.0, 0.0])
     assert temperature == pytest.approx(0.5 * np.mean([0.0, 8.0, 8.0]))
+
+
+@pytest.mark.slow
+def test_most_seeds_order_at_080():
+    """Ordering at φ = 0.80 is the rule, not the default seed's luck: at least 7 of 10 seeds reach ψ6 > 0.7 in the
+    window (measured: 8; the others end as bicrystals with a grain boundary through the window)."""
+    ordered = 0
+    for seed in range(1, 11):
+        scene = small_scene("particles.phi=0.8", "run.frames=84", f"seed={seed}")
+        truth = simulate(scene).truth
+        last = truth[truth.frame == truth.frame.max()][["x_mm", "y_mm"]].to_numpy()
+        ordered += global_psi6(last, np.all(np.abs(last) < 7.5, axis=1)) > 0.7
+    assert ordered >= 7
+
+
+def test_the_densest_start_is_overlap_free():
+    """φ = 0.85, the densest start the simulator makes: overlaps stay within the same budget."""
+    scene = small_scene("particles.phi=0.85", 'run.record="cell"', "run.frames=10")
+    run = simulate(scene)
+    overlaps = np.concatenate(
+        [pair_overlaps(rows[["x_mm", "y_mm"]].to_numpy(), rows.diameter_mm.to_numpy()) for rows in frames_of(run.truth)]
+    )
+    assert overlaps.mean() / D < 0.005 and overlaps.max() / D < 0.02
+    assert np.hypot(run.truth.x_mm, run.truth.y_mm).max() <= scene.wall_radius_mm - D / 2 + 0.02 * D

@@ -19,9 +19,11 @@ def frames_of(truth):
         yield rows
 
 
-def free_layer(positions, velocities, restitution):
-    """Two spheres in the small cell with the bath switched off (relaxation time of ~10¹² drive cycles)."""
-    scene = small_scene(f"particles.restitution={restitution}", "drive.memory_cycles=1e12", "particles.phi=0.01")
+def free_layer(positions, velocities, restitution, scene=None):
+    """Spheres in the small cell with the bath switched off (relaxation time of ~10¹² drive cycles)."""
+    scene = scene or small_scene(
+        f"particles.restitution={restitution}", "drive.memory_cycles=1e12", "particles.phi=0.01"
+    )
     diameters = np.full(len(positions), D)
     layer = DrivenLayer(scene, np.asarray(positions), diameters, np.random.default_rng(0))
     for body, velocity in zip(layer.bodies, velocities, strict=True):
@@ -212,3 +214,34 @@ def test_the_densest_start_is_overlap_free():
     )
     assert overlaps.mean() / D < 0.005 and overlaps.max() / D < 0.02
     assert np.hypot(run.truth.x_mm, run.truth.y_mm).max() <= scene.wall_radius_mm - D / 2 + 0.02 * D
+
+
+def test_polydisperse_spheres_keep_their_own_contact_distance():
+    scene = small_scene(
+        "particles.polydispersity=0.05",
+        "particles.phi=0.6",
+        'run.record="cell"',
+        "run.frames=10",
+        "run.freezing_rate_per_s=0.5",
+    )
+    run = simulate(scene)
+    diameters = run.truth.groupby("particle").diameter_mm.first().to_numpy()
+    assert diameters.std() / D == pytest.approx(0.05 * 0.88, rel=0.15)  # a normal clipped at ±2σ keeps 0.88 σ
+    assert diameters.min() >= 0.9 * D - 1e-12 and diameters.max() <= 1.1 * D + 1e-12
+    overlaps = np.concatenate(
+        [pair_overlaps(rows[["x_mm", "y_mm"]].to_numpy(), rows.diameter_mm.to_numpy()) for rows in frames_of(run.truth)]
+    )
+    assert overlaps.mean() / D < 0.005 and overlaps.max() / D < 0.02
+
+
+def test_friction_couples_spin_and_the_bath_damps_it():
+    scene = small_scene("particles.friction=0.3", "particles.phi=0.01", "drive.memory_cycles=1e12")
+    layer = free_layer([(-2 * D, 0.0), (2 * D, 0.3 * D)], [(100.0, 0.0), (-100.0, 0.0)], 0.9, scene)
+    layer.advance(2000)
+    spins = [body.angular_velocity for body in layer.bodies]
+    assert abs(spins[0]) > 1e-3 and spins[0] == pytest.approx(spins[1], rel=1e-6)  # equal spins, same sense
+    damped = small_scene("particles.friction=0.3", "particles.phi=0.01")
+    layer = free_layer([(-2 * D, 0.0)], [(0.0, 0.0)], 0.9, damped)
+    layer.bodies[0].angular_velocity = 1.0
+    layer.advance(damped.run.substeps * round(damped.bath_relaxation_s * damped.camera.fps))  # one relaxation time
+    assert layer.bodies[0].angular_velocity == pytest.approx(math.exp(-1), rel=0.02)

@@ -142,8 +142,7 @@ def _gradient(
 
 @numba.njit(nogil=True, cache=True, fastmath=True)
 def _fisher(
-    variance,
-    light,
+    weights,
     plate,
     xs,
     ys,
@@ -160,8 +159,9 @@ def _fisher(
     margin,
     spans,
 ):  # pragma: no cover - compiled
-    """Fisher information (I_xx, I_yy, I_xy) of each sphere; xs, ys have shape (spheres, instants)."""
-    height, width = variance.shape
+    """Fisher information (I_xx, I_yy, I_xy) of each sphere; xs, ys have shape (spheres, instants); ``weights``
+    is L²/v per pixel (illumination squared over the noise variance)."""
+    height, width = weights.shape
     size = dfdx.shape[-1]
     spheres, instants = xs.shape
     span = size + 2 * margin
@@ -174,10 +174,11 @@ def _fisher(
         if instants == 1:
             ix, a, tx = _phase(xs[n, 0], phases)
             iy, b, ty = _phase(ys[n, 0], phases)
-            w00 = (1.0 - ty) * (1.0 - tx)
-            w01 = (1.0 - ty) * tx
-            w10 = ty * (1.0 - tx)
-            w11 = ty * tx
+            w00 = np.float32((1.0 - ty) * (1.0 - tx))
+            w01 = np.float32((1.0 - ty) * tx)
+            w10 = np.float32(ty * (1.0 - tx))
+            w11 = np.float32(ty * tx)
+            amp32 = np.float32(amp)
             top = iy - centre
             left = ix - centre
             sxx = 0.0
@@ -204,12 +205,12 @@ def _fisher(
                             w01,
                             w10,
                             w11,
-                            amp,
+                            amp32,
                             plate[y, x],
                             alpha_terms,
                             same,
                         )
-                        weight = light[y, x] * light[y, x] / variance[y, x]
+                        weight = weights[y, x]
                         sxx += gx * gx * weight
                         syy += gy * gy * weight
                         sxy += gx * gy * weight
@@ -269,7 +270,7 @@ def _fisher(
                 x = base_x + gx_index
                 if x < 0 or x >= width:
                     continue
-                weight = light[y, x] * light[y, x] / variance[y, x]
+                weight = weights[y, x]
                 gx = grad_x[gy_index, gx_index]
                 gy = grad_y[gy_index, gx_index]
                 out[n, 0] += gx * gx * weight
@@ -520,9 +521,11 @@ class Camera:
         reach = np.max(np.abs(np.concatenate([xs - frame.x[:, None], ys - frame.y[:, None]], axis=1)), initial=0.0)
         gain = self.gain
         plate_dn = self.plate * gain
+        weights = 1.0 / self.variance_dn2(expected_e)
+        if self.scene.effects.illumination:
+            weights *= self.light * self.light
         information = _fisher(
-            self.variance_dn2(expected_e),
-            self.light,
+            weights.astype(np.float32, copy=False),
             plate_dn,
             xs,
             ys,

@@ -32,9 +32,9 @@ import numpy as np
 
 from pipeline.cli import Command
 from pipeline.errors import InputError
+from pipeline.particle_model import build_templates, draw_sphere
 from synthetic.movie import MovieWriter
-from synthetic.optics import build_templates, look_for
-from synthetic.render import Camera, draw_sphere, render_movie
+from synthetic.render import Camera, look_for, render_movie
 from synthetic.scene import Scene, load_scene
 from synthetic.simulate import DrivenLayer, pair_overlaps, simulate, start_layer
 

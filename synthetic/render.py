@@ -44,81 +44,25 @@ import numpy as np
 import pandas as pd
 from scipy.ndimage import gaussian_filter
 
+from pipeline.particle_model import (
+    TAIL,
+    Look,
+    Templates,
+    build_templates,
+    composite,
+    lerp,
+    phase_of,
+    row_spans,
+    solid_spans,
+)
 from pipeline.progress import NoProgress
-from synthetic.optics import TAIL, Templates, build_templates, look_for
-from synthetic.scene import Scene
+from synthetic.scene import Optics, Scene
 
 SLOPE_TAIL = 1e-5
 """Template derivatives below this fraction of their largest value are left out of the Fisher information (their
 squared contribution is below 1e-10 of the largest)."""
 POISSON_EXACT_BELOW_E = 100.0
 """Mean signal (electrons) below which shot noise is drawn from the Poisson distribution itself."""
-
-
-@numba.njit(nogil=True, cache=True, fastmath=True, inline="always")
-def _phase(x, phases):  # pragma: no cover - compiled
-    """Integer pixel, template phase index and bilinear weight of one coordinate."""
-    pixel = math.floor(x)
-    u = (x - pixel) * phases
-    index = min(int(u), phases - 1)
-    return pixel, index, u - index
-
-
-@numba.njit(nogil=True, cache=True, fastmath=True, inline="always")
-def _lerp(table, k, b, a, row, col, w00, w01, w10, w11):  # pragma: no cover - compiled
-    return (
-        w00 * table[k, b, a, row, col]
-        + w01 * table[k, b, a + 1, row, col]
-        + w10 * table[k, b + 1, a, row, col]
-        + w11 * table[k, b + 1, a + 1, row, col]
-    )
-
-
-@numba.njit(nogil=True, cache=True, fastmath=True)
-def _composite(out, xs, ys, amps, kinds, f, alpha, opaque, same, phases, centre, spans, solid):  # pragma: no cover
-    """Composite spheres into ``out`` in the given order: out ← out (1 − α) + A f (α = 0 when not opaque; f is
-    not read when ``same``, f = α). Where ``same`` and a row's ``solid`` columns [lo, hi) have α = 1 at every
-    phase, the pixel is simply A."""
-    height, width = out.shape
-    size = f.shape[-1]
-    for n in range(xs.shape[0]):
-        ix, a, tx = _phase(xs[n], phases)
-        iy, b, ty = _phase(ys[n], phases)
-        # Single precision inside the patch loop lets LLVM vectorize it; positions stay double precision.
-        w00 = np.float32((1.0 - ty) * (1.0 - tx))
-        w01 = np.float32((1.0 - ty) * tx)
-        w10 = np.float32(ty * (1.0 - tx))
-        w11 = np.float32(ty * tx)
-        one = np.float32(1.0)
-        k = kinds[n]
-        amp = np.float32(amps[n])
-        top = iy - centre
-        left = ix - centre
-        for row in range(size):
-            y = top + row
-            if y < 0 or y >= height:
-                continue
-            lo = max(spans[row, 0], -left)
-            hi = min(spans[row, 1], width - left)
-            if same:
-                inner_lo = min(max(solid[row, 0], lo), hi)
-                inner_hi = max(min(solid[row, 1], hi), inner_lo)
-                for col in range(lo, inner_lo):
-                    cover = _lerp(alpha, k, b, a, row, col, w00, w01, w10, w11)
-                    out[y, left + col] = out[y, left + col] * (one - cover) + amp * cover
-                for col in range(inner_lo, inner_hi):
-                    out[y, left + col] = amp
-                for col in range(inner_hi, hi):
-                    cover = _lerp(alpha, k, b, a, row, col, w00, w01, w10, w11)
-                    out[y, left + col] = out[y, left + col] * (one - cover) + amp * cover
-                continue
-            for col in range(lo, hi):
-                x = left + col
-                value = amp * _lerp(f, k, b, a, row, col, w00, w01, w10, w11)
-                if opaque:
-                    out[y, x] = out[y, x] * (one - _lerp(alpha, k, b, a, row, col, w00, w01, w10, w11)) + value
-                else:
-                    out[y, x] += value
 
 
 @numba.njit(nogil=True, cache=True, fastmath=True, inline="always")
@@ -129,14 +73,14 @@ def _gradient(
     if same:  # f = α (the disk look): (A − B) ∂α
         scale = amp - plate
         return (
-            scale * _lerp(dadx, k, b, a, row, col, w00, w01, w10, w11),
-            scale * _lerp(dady, k, b, a, row, col, w00, w01, w10, w11),
+            scale * lerp(dadx, k, b, a, row, col, w00, w01, w10, w11),
+            scale * lerp(dady, k, b, a, row, col, w00, w01, w10, w11),
         )
-    gx = amp * _lerp(dfdx, k, b, a, row, col, w00, w01, w10, w11)
-    gy = amp * _lerp(dfdy, k, b, a, row, col, w00, w01, w10, w11)
+    gx = amp * lerp(dfdx, k, b, a, row, col, w00, w01, w10, w11)
+    gy = amp * lerp(dfdy, k, b, a, row, col, w00, w01, w10, w11)
     if alpha_terms:
-        gx -= plate * _lerp(dadx, k, b, a, row, col, w00, w01, w10, w11)
-        gy -= plate * _lerp(dady, k, b, a, row, col, w00, w01, w10, w11)
+        gx -= plate * lerp(dadx, k, b, a, row, col, w00, w01, w10, w11)
+        gy -= plate * lerp(dady, k, b, a, row, col, w00, w01, w10, w11)
     return gx, gy
 
 
@@ -172,8 +116,8 @@ def _fisher(
         k = kinds[n]
         amp = amps[n]
         if instants == 1:
-            ix, a, tx = _phase(xs[n, 0], phases)
-            iy, b, ty = _phase(ys[n, 0], phases)
+            ix, a, tx = phase_of(xs[n, 0], phases)
+            iy, b, ty = phase_of(ys[n, 0], phases)
             w00 = np.float32((1.0 - ty) * (1.0 - tx))
             w01 = np.float32((1.0 - ty) * tx)
             w10 = np.float32(ty * (1.0 - tx))
@@ -224,8 +168,8 @@ def _fisher(
         base_x = math.floor(xs[n, instants // 2]) - centre - margin
         base_y = math.floor(ys[n, instants // 2]) - centre - margin
         for m in range(instants):
-            ix, a, tx = _phase(xs[n, m], phases)
-            iy, b, ty = _phase(ys[n, m], phases)
+            ix, a, tx = phase_of(xs[n, m], phases)
+            iy, b, ty = phase_of(ys[n, m], phases)
             w00 = (1.0 - ty) * (1.0 - tx)
             w01 = (1.0 - ty) * tx
             w10 = ty * (1.0 - tx)
@@ -355,9 +299,9 @@ class Camera:
         image = (np.abs(self.stack["f"]) > tail) | (np.abs(self.stack["alpha"]) > tail)
         slope = sum(np.abs(self.stack[name]) for name in ("dfdx", "dfdy", "dadx", "dady"))
         slope = slope > SLOPE_TAIL * slope.max()
-        self.image_spans = _row_spans(image)
-        self.solid_spans = _solid_spans(self.stack["alpha"] >= np.float32(1.0 - TAIL))
-        self.slope_spans = _row_spans(slope, segments=2)
+        self.image_spans = row_spans(image)
+        self.solid_spans = solid_spans(self.stack["alpha"] >= np.float32(1.0 - TAIL))
+        self.slope_spans = row_spans(slope, segments=2)
         self.plate = self._plate()
         self.light = self._light()
         self.exposure_instants = self._instants()
@@ -436,7 +380,7 @@ class Camera:
                 layer[...] = self.plate
             else:
                 layer = self.plate.copy()
-            _composite(
+            composite(
                 layer,
                 (frame.x + frame.vx * instant)[order],
                 (frame.y + frame.vy * instant)[order],
@@ -553,61 +497,18 @@ class Camera:
         return crlb_x, crlb_y
 
 
-def _row_spans(mask: np.ndarray, segments: int = 1) -> np.ndarray:
-    """For each row of a template patch, up to ``segments`` half-open column ranges [lo, hi) outside which every
-    template of every phase and level is zero; shape (rows, 2 · segments). With two segments a ring (the derivative
-    of a disk) skips its hollow middle; the first segment then covers the row when it has no gap."""
-    patch = mask.reshape(-1, *mask.shape[-2:]).any(axis=0)
-    spans = np.zeros((patch.shape[0], 2 * segments), dtype=np.int64)
-    for row, values in enumerate(patch):
-        columns = np.flatnonzero(values)
-        if not len(columns):
-            continue
-        gaps = np.flatnonzero(np.diff(columns) > 1)
-        if segments == 2 and len(gaps):
-            widest = gaps[np.argmax(np.diff(columns)[gaps])]
-            spans[row] = columns[0], columns[widest] + 1, columns[widest + 1], columns[-1] + 1
-        else:
-            spans[row, :2] = columns[0], columns[-1] + 1
-    return spans
-
-
-def draw_sphere(templates: Templates, x: float, y: float, shape: tuple[int, int]) -> np.ndarray:
-    """One sphere of unit peak at (x, y) px on a black image of ``shape``, drawn by the renderer's own kernel."""
-    f, alpha = templates.f[None], templates.alpha[None]
-    image = np.zeros(shape, dtype=np.float32)
-    tail = np.float32(TAIL)
-    _composite(
-        image,
-        np.array([x]),
-        np.array([y]),
-        np.ones(1),
-        np.zeros(1, dtype=np.int64),
-        f,
-        alpha,
-        templates.look.opaque,
-        templates.look.kind == "disk",
-        templates.phases,
-        templates.centre,
-        _row_spans((np.abs(f) > tail) | (np.abs(alpha) > tail)),
-        _solid_spans(alpha >= np.float32(1.0 - TAIL)),
+def look_for(kind: str, diameter_px: float, optics: Optics, scale: float = 1.0) -> Look:
+    """The :class:`Look` of the scene's camera for a sphere whose apparent diameter is ``scale`` · D."""
+    radius = 0.5 * diameter_px * scale
+    return Look(
+        kind=kind,
+        radius_px=radius,
+        edge_width_px=optics.edge_width_px,
+        sigma_px=optics.spot_sigma_diameters * diameter_px * scale,
+        ring_radius_px=radius * math.sin(math.radians(optics.light_angle_deg) / 2.0),
+        highlight_width_px=optics.highlight_width_px,
+        diffuse=optics.diffuse_fraction,
     )
-    return image
-
-
-def _solid_spans(mask: np.ndarray) -> np.ndarray:
-    """For each row, the widest run of columns [lo, hi) where ``mask`` holds for every template (lo = hi = 0 when
-    there is none); shape (rows, 2)."""
-    patch = mask.reshape(-1, *mask.shape[-2:]).all(axis=0)
-    spans = np.zeros((patch.shape[0], 2), dtype=np.int64)
-    for row, values in enumerate(patch):
-        padded = np.concatenate([[False], values, [False]]).astype(np.int8)
-        starts = np.flatnonzero(np.diff(padded) == 1)
-        ends = np.flatnonzero(np.diff(padded) == -1)
-        if len(starts):
-            widest = np.argmax(ends - starts)
-            spans[row] = starts[widest], ends[widest]
-    return spans
 
 
 def illumination_map(width: int, height: int, gradient: float, vignetting: float) -> np.ndarray:

@@ -13,8 +13,8 @@ import tifffile
 
 import synthetic.render as render
 from pipeline.cli import main
+from pipeline.particle_model import Look, build_templates, draw_sphere
 from pipeline.store import open_run, write_stage
-from synthetic.optics import Look, build_templates
 from synthetic.render import Camera, FrameInput, illumination_map
 from tests.conftest import SCENES, small_scene
 
@@ -51,7 +51,7 @@ def test_templates_match_the_pixel_area_integral():
     )
     templates = build_templates(look, 8)
     x, y = 30.37, 40.81
-    image = render.draw_sphere(templates, x, y, (60, 60))
+    image = draw_sphere(templates, x, y, (60, 60))
     fine = (np.arange(32) + 0.5) / 32 - 0.5
     rows, cols = np.indices((60, 60))
     sy = rows[..., None, None] + fine[:, None]

@@ -1,8 +1,10 @@
-"""Particle images: the radial models of the three looks, and their pixel-integrated templates.
+"""The particle image model: the radial models of the looks, their pixel-integrated templates, and the kernel
+that draws them.
 
 A look gives, for the distance r (px) from a sphere's centre, its relative brightness f(r) (peak ≈ 1) and its
-opacity α(r) (the fraction of the plate it hides; 0 for the transparent gaussian spot). The renderer composites
-``out ← out (1 − α) + A f`` for each sphere.
+opacity α(r) (the fraction of the plate it hides; 0 for the transparent gaussian spot). An image of many spheres is
+composited ``out ← out (1 − α) + A f``, one sphere after another (:func:`composite`). The model lives on the analysis
+side because detection fits it; the synthetic camera draws with the same code.
 
 Templates hold each look integrated over every pixel's area (``supersample`` × ``supersample`` samples per pixel)
 for the sphere's centre at each of (K + 1)² sub-pixel phases, K = :data:`PHASES`, with the derivatives of f and α
@@ -20,6 +22,7 @@ import functools
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 PHASES = 8
@@ -81,20 +84,6 @@ class Look:
         body = self.diffuse / (1.0 + np.exp(2.0 * (r - rim) / self.edge_width_px))
         ring = np.exp(-0.5 * ((r - self.ring_radius_px) / self.highlight_width_px) ** 2)
         return alpha * np.minimum(body + ring, 1.0), alpha
-
-
-def look_for(kind: str, diameter_px: float, optics: object, scale: float = 1.0) -> Look:
-    """The :class:`Look` of the scene's camera for a sphere whose apparent diameter is ``scale`` · D."""
-    radius = 0.5 * diameter_px * scale
-    return Look(
-        kind=kind,
-        radius_px=radius,
-        edge_width_px=optics.edge_width_px,
-        sigma_px=optics.spot_sigma_diameters * diameter_px * scale,
-        ring_radius_px=radius * math.sin(math.radians(optics.light_angle_deg) / 2.0),
-        highlight_width_px=optics.highlight_width_px,
-        diffuse=optics.diffuse_fraction,
-    )
 
 
 @dataclass(frozen=True)
@@ -160,3 +149,126 @@ def build_templates(look: Look, supersample: int, phases: int = PHASES, centre: 
             pooled = values.reshape(phases + 1, size, supersample, size, supersample).mean(axis=(2, 4))
             arrays[name][b] = pooled
     return Templates(look=look, phases=phases, centre=centre, **arrays)
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True, inline="always")
+def phase_of(x, phases):  # pragma: no cover - compiled
+    """Integer pixel, template phase index and bilinear weight of one coordinate."""
+    pixel = math.floor(x)
+    u = (x - pixel) * phases
+    index = min(int(u), phases - 1)
+    return pixel, index, u - index
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True, inline="always")
+def lerp(table, k, b, a, row, col, w00, w01, w10, w11):  # pragma: no cover - compiled
+    return (
+        w00 * table[k, b, a, row, col]
+        + w01 * table[k, b, a + 1, row, col]
+        + w10 * table[k, b + 1, a, row, col]
+        + w11 * table[k, b + 1, a + 1, row, col]
+    )
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True)
+def composite(out, xs, ys, amps, kinds, f, alpha, opaque, same, phases, centre, spans, solid):  # pragma: no cover
+    """Composite spheres into ``out`` in the given order: out ← out (1 − α) + A f (α = 0 when not opaque; f is
+    not read when ``same``, f = α). Where ``same`` and a row's ``solid`` columns [lo, hi) have α = 1 at every
+    phase, the pixel is simply A."""
+    height, width = out.shape
+    size = f.shape[-1]
+    for n in range(xs.shape[0]):
+        ix, a, tx = phase_of(xs[n], phases)
+        iy, b, ty = phase_of(ys[n], phases)
+        # Single precision inside the patch loop lets LLVM vectorize it; positions stay double precision.
+        w00 = np.float32((1.0 - ty) * (1.0 - tx))
+        w01 = np.float32((1.0 - ty) * tx)
+        w10 = np.float32(ty * (1.0 - tx))
+        w11 = np.float32(ty * tx)
+        one = np.float32(1.0)
+        k = kinds[n]
+        amp = np.float32(amps[n])
+        top = iy - centre
+        left = ix - centre
+        for row in range(size):
+            y = top + row
+            if y < 0 or y >= height:
+                continue
+            lo = max(spans[row, 0], -left)
+            hi = min(spans[row, 1], width - left)
+            if same:
+                inner_lo = min(max(solid[row, 0], lo), hi)
+                inner_hi = max(min(solid[row, 1], hi), inner_lo)
+                for col in range(lo, inner_lo):
+                    cover = lerp(alpha, k, b, a, row, col, w00, w01, w10, w11)
+                    out[y, left + col] = out[y, left + col] * (one - cover) + amp * cover
+                for col in range(inner_lo, inner_hi):
+                    out[y, left + col] = amp
+                for col in range(inner_hi, hi):
+                    cover = lerp(alpha, k, b, a, row, col, w00, w01, w10, w11)
+                    out[y, left + col] = out[y, left + col] * (one - cover) + amp * cover
+                continue
+            for col in range(lo, hi):
+                x = left + col
+                value = amp * lerp(f, k, b, a, row, col, w00, w01, w10, w11)
+                if opaque:
+                    out[y, x] = out[y, x] * (one - lerp(alpha, k, b, a, row, col, w00, w01, w10, w11)) + value
+                else:
+                    out[y, x] += value
+
+
+def row_spans(mask: np.ndarray, segments: int = 1) -> np.ndarray:
+    """For each row of a template patch, up to ``segments`` half-open column ranges [lo, hi) outside which every
+    template of every phase and level is zero; shape (rows, 2 · segments). With two segments a ring (the derivative
+    of a disk) skips its hollow middle; the first segment then covers the row when it has no gap."""
+    patch = mask.reshape(-1, *mask.shape[-2:]).any(axis=0)
+    spans = np.zeros((patch.shape[0], 2 * segments), dtype=np.int64)
+    for row, values in enumerate(patch):
+        columns = np.flatnonzero(values)
+        if not len(columns):
+            continue
+        gaps = np.flatnonzero(np.diff(columns) > 1)
+        if segments == 2 and len(gaps):
+            widest = gaps[np.argmax(np.diff(columns)[gaps])]
+            spans[row] = columns[0], columns[widest] + 1, columns[widest + 1], columns[-1] + 1
+        else:
+            spans[row, :2] = columns[0], columns[-1] + 1
+    return spans
+
+
+def draw_sphere(templates: Templates, x: float, y: float, shape: tuple[int, int]) -> np.ndarray:
+    """One sphere of unit peak at (x, y) px on a black image of ``shape``, drawn by the renderer's own kernel."""
+    f, alpha = templates.f[None], templates.alpha[None]
+    image = np.zeros(shape, dtype=np.float32)
+    tail = np.float32(TAIL)
+    composite(
+        image,
+        np.array([x]),
+        np.array([y]),
+        np.ones(1),
+        np.zeros(1, dtype=np.int64),
+        f,
+        alpha,
+        templates.look.opaque,
+        templates.look.kind == "disk",
+        templates.phases,
+        templates.centre,
+        row_spans((np.abs(f) > tail) | (np.abs(alpha) > tail)),
+        solid_spans(alpha >= np.float32(1.0 - TAIL)),
+    )
+    return image
+
+
+def solid_spans(mask: np.ndarray) -> np.ndarray:
+    """For each row, the widest run of columns [lo, hi) where ``mask`` holds for every template (lo = hi = 0 when
+    there is none); shape (rows, 2)."""
+    patch = mask.reshape(-1, *mask.shape[-2:]).all(axis=0)
+    spans = np.zeros((patch.shape[0], 2), dtype=np.int64)
+    for row, values in enumerate(patch):
+        padded = np.concatenate([[False], values, [False]]).astype(np.int8)
+        starts = np.flatnonzero(np.diff(padded) == 1)
+        ends = np.flatnonzero(np.diff(padded) == -1)
+        if len(starts):
+            widest = np.argmax(ends - starts)
+            spans[row] = starts[widest], ends[widest]
+    return spans

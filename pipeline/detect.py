@@ -1,0 +1,312 @@
+"""Detection and sub-pixel localization of spheres in one frame, by least-squares fitting of the particle model.
+
+Method (after the convolution-based least-squares method of the authors' lab, M. D. Shattuck, Levich Institute):
+
+1. **Levels.** The plate level B and the sphere level are the 5th and 99.5th percentiles of the frame.
+2. **Candidates.** Local maxima of the frame smoothed with a Gaussian of σ = ``smoothing_diameters`` · D, at least
+   ``separation_diameters`` · D apart, brighter than B + ``threshold`` × (sphere level − B); sub-pixel start by a
+   parabola through the maximum and its neighbours.
+3. **Fit.** The frame is modelled as the plate with every sphere composited on it,
+   μ = B (1 − α) + A f per sphere (:mod:`pipeline.particle_model`), and each sphere's centre and peak A are refined by
+   Gauss–Newton steps on the residual of the whole model, so touching and overlapping neighbours are accounted for
+   (block-Jacobi: all spheres step together, then the model is redrawn).
+4. **Uncertainty.** ``ep`` is the standard error of the centre from the fit, √(σ̂² [(JᵀJ)⁻¹]), σ̂² the residual
+   variance of the sphere's pixels, averaged over x and y.
+
+Units: pixels, origin at the centre of pixel (0, 0), x to the right, y down; levels in the frame's digital numbers.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import cv2
+import numba
+import numpy as np
+import pandas as pd
+from scipy.spatial import cKDTree
+
+from pipeline.config import bounded
+from pipeline.particle_model import TAIL, Look, build_templates, composite, lerp, phase_of, row_spans, solid_spans
+
+COLUMNS = ("x", "y", "mass", "size", "ecc", "signal", "ep")
+
+
+@dataclass(frozen=True)
+class DetectConfig:
+    """Detection parameters (defaults in ``configs/detect.toml``).
+
+    ``diameter_px`` and ``edge_width_px`` describe the ideal particle fitted, [1 − tanh((r − D/2)/w)]/2;
+    ``iterations`` Gauss–Newton steps refine every sphere (the accuracy knob).
+    """
+
+    diameter_px: float = bounded(gt=2)
+    edge_width_px: float = bounded(gt=0)
+    look: Literal["disk"]
+    smoothing_diameters: float = bounded(gt=0, le=1)
+    separation_diameters: float = bounded(gt=0, le=1.5)
+    threshold: float = bounded(gt=0, lt=1)
+    iterations: int = bounded(ge=1, le=50)
+    supersample: int = bounded(ge=1, le=16)
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True)
+def _gauss_newton(residual, plate, xs, ys, amps, dadx, dady, alpha, phases, centre, spans):  # pragma: no cover
+    """One Gauss–Newton step (Δx, Δy, ΔA) per sphere on the shared residual, and the fit's variances of x and y.
+
+    Model of sphere n's pixels: μ = B (1 − α) + A α, so ∂μ/∂x = (A − B) ∂α/∂x, ∂μ/∂A = α.
+    """
+    height, width = residual.shape
+    size = alpha.shape[-1]
+    count = xs.shape[0]
+    steps = np.zeros((count, 3))
+    variances = np.full((count, 2), np.inf)
+    for n in range(count):
+        ix, a, tx = phase_of(xs[n], phases)
+        iy, b, ty = phase_of(ys[n], phases)
+        w00 = (1.0 - ty) * (1.0 - tx)
+        w01 = (1.0 - ty) * tx
+        w10 = ty * (1.0 - tx)
+        w11 = ty * tx
+        contrast = amps[n] - plate
+        top = iy - centre
+        left = ix - centre
+        m = np.zeros((3, 3))
+        v = np.zeros(3)
+        squares = 0.0
+        pixels = 0
+        for row in range(size):
+            y = top + row
+            if y < 0 or y >= height:
+                continue
+            for col in range(max(spans[row, 0], -left), min(spans[row, 1], width - left)):
+                x = left + col
+                jx = contrast * lerp(dadx, 0, b, a, row, col, w00, w01, w10, w11)
+                jy = contrast * lerp(dady, 0, b, a, row, col, w00, w01, w10, w11)
+                ja = lerp(alpha, 0, b, a, row, col, w00, w01, w10, w11)
+                r = residual[y, x]
+                m[0, 0] += jx * jx
+                m[0, 1] += jx * jy
+                m[0, 2] += jx * ja
+                m[1, 1] += jy * jy
+                m[1, 2] += jy * ja
+                m[2, 2] += ja * ja
+                v[0] += jx * r
+                v[1] += jy * r
+                v[2] += ja * r
+                squares += r * r
+                pixels += 1
+        m[1, 0] = m[0, 1]
+        m[2, 0] = m[0, 2]
+        m[2, 1] = m[1, 2]
+        if pixels <= 3:
+            continue
+        determinant = np.linalg.det(m)
+        if not determinant > 1e-12 * (m[0, 0] * m[1, 1] * m[2, 2] + 1e-300):
+            continue
+        inverse = np.linalg.inv(m)
+        steps[n] = inverse @ v
+        noise = squares / (pixels - 3)
+        variances[n, 0] = noise * inverse[0, 0]
+        variances[n, 1] = noise * inverse[1, 1]
+    return steps, variances
+
+
+class Locator:
+    """Finds and fits the spheres of frames of one movie; the model templates are built once.
+
+    Parameters
+    ----------
+    config
+        The detection parameters.
+    """
+
+    def __init__(self, config: DetectConfig) -> None:
+        self.config = config
+        look = Look(
+            kind=config.look,
+            radius_px=config.diameter_px / 2.0,
+            edge_width_px=config.edge_width_px,
+            sigma_px=1.0,
+            ring_radius_px=0.0,
+            highlight_width_px=1.0,
+            diffuse=0.0,
+        )
+        self.templates = build_templates(look, config.supersample)
+        tail = np.float32(TAIL)
+        alpha = self.templates.alpha[None]
+        self.alpha = alpha
+        self.dadx = self.templates.dadx[None]
+        self.dady = self.templates.dady[None]
+        self.spans = row_spans(np.abs(alpha) > tail)
+        self.solid = solid_spans(alpha >= np.float32(1.0 - TAIL))
+        radius = max(1, round(config.separation_diameters * config.diameter_px / 2.0))
+        self.peak_kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+
+    def levels(self, frame: np.ndarray) -> tuple[float, float]:
+        """Plate and sphere levels: the 5th and 99.5th percentiles."""
+        low, high = np.percentile(frame, [5.0, 99.5])
+        return float(low), float(high)
+
+    def candidates(
+        self, image: np.ndarray, level: float, contrast: float, known: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Sub-pixel starting centres (x, y) of bright blobs in a float32 image: local maxima of the smoothed image
+        above ``level`` + ``threshold`` · ``contrast``, at least the separation apart and from the ``known`` centres."""
+        sigma = self.config.smoothing_diameters * self.config.diameter_px
+        smooth = cv2.GaussianBlur(image, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+        peaks = (smooth >= cv2.dilate(smooth, self.peak_kernel)) & (smooth > level + self.config.threshold * contrast)
+        rows, cols = np.nonzero(peaks)
+        if len(rows) == 0:
+            return np.zeros(0), np.zeros(0)
+        # Flat tops give several equal maxima: keep the brightest of any group closer than the separation.
+        order = np.argsort(-smooth[rows, cols], kind="stable")
+        rows, cols = rows[order], cols[order]
+        points = np.column_stack([cols, rows]).astype(float)
+        reach = self.config.separation_diameters * self.config.diameter_px
+        keep = np.ones(len(rows), dtype=bool)
+        if known is not None and len(known):
+            keep &= ~np.isfinite(cKDTree(known).query(points, distance_upper_bound=reach)[0])
+        for index, neighbours in enumerate(cKDTree(points).query_ball_point(points, reach)):
+            if keep[index]:
+                for other in neighbours:
+                    if other > index:
+                        keep[other] = False
+        rows, cols = rows[keep], cols[keep]
+        return cols + _vertex(smooth, rows, cols, axis=1), rows + _vertex(smooth, rows, cols, axis=0)
+
+    def model(
+        self, shape: tuple[int, int], plate: float, xs: np.ndarray, ys: np.ndarray, amps: np.ndarray
+    ) -> np.ndarray:
+        """The modelled frame: the plate with every sphere composited on it."""
+        image = np.full(shape, plate, dtype=np.float32)
+        composite(
+            image,
+            xs,
+            ys,
+            amps,
+            np.zeros(len(xs), dtype=np.int64),
+            self.alpha,
+            self.alpha,
+            True,
+            True,
+            self.templates.phases,
+            self.templates.centre,
+            self.spans,
+            self.solid,
+        )
+        return image
+
+    def _fit(
+        self, image: np.ndarray, plate: float, xs: np.ndarray, ys: np.ndarray, amps: np.ndarray, iterations: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``iterations`` block-Jacobi Gauss–Newton steps of every sphere against the whole frame's model."""
+        variances = np.full((len(xs), 2), np.inf)
+        for _ in range(iterations):
+            residual = image - self.model(image.shape, plate, xs, ys, amps)
+            steps, variances = _gauss_newton(
+                residual,
+                plate,
+                xs,
+                ys,
+                amps,
+                self.dadx,
+                self.dady,
+                self.alpha,
+                self.templates.phases,
+                self.templates.centre,
+                self.spans,
+            )
+            # Keep steps within a pixel: the linearization holds over the edge width, not beyond.
+            steps[:, :2] = np.clip(steps[:, :2], -1.0, 1.0)
+            xs, ys, amps = xs + steps[:, 0], ys + steps[:, 1], amps + steps[:, 2]
+        return xs, ys, amps, variances
+
+    def locate(self, frame: np.ndarray) -> pd.DataFrame:
+        """Detect and fit every sphere of one frame; a table with the columns of :data:`COLUMNS`."""
+        image = np.ascontiguousarray(frame, dtype=np.float32)
+        plate, top = self.levels(image)
+        if not top > plate:  # a uniform frame holds no sphere
+            return _empty()
+        xs, ys = self.candidates(image, plate, top - plate)
+        if len(xs) == 0:
+            return _empty()
+        amps = np.full(len(xs), top, dtype=np.float64)
+        start_x, start_y = xs.copy(), ys.copy()
+        # Half the steps, then spheres the model still misses (most often those cut by the frame's edge, whose
+        # unmodelled light would pull their neighbours) are added from the residual, then the other half.
+        first = max(1, self.config.iterations // 2)
+        xs, ys, amps, variances = self._fit(image, plate, xs, ys, amps, first)
+        residual = image - self.model(image.shape, plate, xs, ys, amps)
+        extra_x, extra_y = self.candidates(residual, 0.0, 0.3 * (top - plate), known=np.column_stack([xs, ys]))
+        if len(extra_x):
+            # A blob against the frame's edge is a sphere whose centre lies beyond it: start half a radius outside.
+            height, width = image.shape
+            push = 0.25 * self.config.diameter_px
+            extra_x = np.where(extra_x < 1, -push, np.where(extra_x > width - 2, width - 1 + push, extra_x))
+            extra_y = np.where(extra_y < 1, -push, np.where(extra_y > height - 2, height - 1 + push, extra_y))
+            xs, ys = np.concatenate([xs, extra_x]), np.concatenate([ys, extra_y])
+            amps = np.concatenate([amps, np.full(len(extra_x), top)])
+            start_x, start_y = np.concatenate([start_x, extra_x]), np.concatenate([start_y, extra_y])
+        xs, ys, amps, variances = self._fit(image, plate, xs, ys, amps, max(1, self.config.iterations - first))
+        limit = 0.5 * self.config.diameter_px
+        moved = np.hypot(xs - start_x, ys - start_y)
+        good = np.isfinite(xs) & np.isfinite(ys) & (moved < limit) & (amps > plate)
+        good &= np.all(np.isfinite(variances), axis=1)
+        xs, ys, amps, variances = xs[good], ys[good], amps[good], variances[good]
+        mass = (amps - plate) * float(self.alpha[0, 0, 0].sum())
+        ep = np.sqrt(variances.mean(axis=1))
+        size, ecc = _moments(image - plate, xs, ys, 0.5 * self.config.diameter_px)
+        table = pd.DataFrame(
+            {"x": xs, "y": ys, "mass": mass, "size": size, "ecc": ecc, "signal": amps - plate, "ep": ep}
+        )
+        return table[np.isfinite(table.to_numpy()).all(axis=1)].reset_index(drop=True)
+
+
+def _vertex(image: np.ndarray, rows: np.ndarray, cols: np.ndarray, axis: int) -> np.ndarray:
+    """Offset of the vertex of the parabola through a maximum and its two neighbours along ``axis`` (±0.5 px)."""
+    height, width = image.shape
+    if axis == 1:
+        before = image[rows, np.maximum(cols - 1, 0)]
+        after = image[rows, np.minimum(cols + 1, width - 1)]
+    else:
+        before = image[np.maximum(rows - 1, 0), cols]
+        after = image[np.minimum(rows + 1, height - 1), cols]
+    centre = image[rows, cols]
+    curvature = before - 2.0 * centre + after
+    with np.errstate(divide="ignore", invalid="ignore"):
+        offset = np.where(curvature < 0, 0.5 * (before - after) / curvature, 0.0)
+    return np.clip(offset, -0.5, 0.5)
+
+
+def _moments(image: np.ndarray, xs: np.ndarray, ys: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Radius of gyration and eccentricity of the plate-subtracted brightness within ``radius`` of each centre."""
+    height, width = image.shape
+    reach = math.ceil(radius)
+    size = np.zeros(len(xs))
+    ecc = np.zeros(len(xs))
+    offsets = np.arange(-reach, reach + 1)
+    for n, (x, y) in enumerate(zip(xs, ys, strict=True)):
+        rows = np.clip(round(y) + offsets, 0, height - 1)
+        cols = np.clip(round(x) + offsets, 0, width - 1)
+        patch = np.clip(image[np.ix_(rows, cols)], 0.0, None)
+        dy = rows[:, None] - y
+        dx = cols[None, :] - x
+        inside = dx**2 + dy**2 <= radius**2
+        weight = np.where(inside, patch, 0.0)
+        total = weight.sum()
+        if total <= 0:
+            size[n], ecc[n] = np.nan, np.nan
+            continue
+        mxx = (weight * dx**2).sum() / total
+        myy = (weight * dy**2).sum() / total
+        mxy = (weight * dx * dy).sum() / total
+        size[n] = math.sqrt(mxx + myy)
+        ecc[n] = math.sqrt((mxx - myy) ** 2 + 4 * mxy**2) / (mxx + myy) if mxx + myy > 0 else np.nan
+    return size, ecc
+
+
+def _empty() -> pd.DataFrame:
+    return pd.DataFrame({name: np.zeros(0) for name in COLUMNS})

@@ -9,7 +9,8 @@ Method (after the convolution-based least-squares method of the authors' lab, M.
 3. **Fit.** The frame is modelled as the plate with every sphere composited on it,
    μ = B (1 − α) + A f per sphere (:mod:`pipeline.particle_model`), and each sphere's centre and peak A are refined by
    Gauss–Newton steps on the residual of the whole model, so touching and overlapping neighbours are accounted for
-   (block-Jacobi: all spheres step together, then the model is redrawn).
+   (block-Jacobi: all spheres step together, then the model is redrawn). After half the steps, blobs left in the
+   residual (chiefly spheres cut by the frame's edge, whose light would pull their neighbours) join the fit.
 4. **Uncertainty.** ``ep`` is the standard error of the centre from the fit, √(σ̂² [(JᵀJ)⁻¹]), σ̂² the residual
    variance of the sphere's pixels, averaged over x and y.
 

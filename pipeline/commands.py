@@ -1,15 +1,25 @@
-"""The analysis side's subcommands that read run files: ``info`` and ``export``."""
+"""The analysis side's subcommands: ``detect``, and ``info`` and ``export`` for run files."""
 
 from __future__ import annotations
 
 import argparse
 import os
+import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
+
 from pipeline.cli import Command, output_path
+from pipeline.config import build, merge, parse_overrides, read_toml, to_mapping, to_toml
+from pipeline.detect import DetectConfig, Locator
 from pipeline.errors import InputError
-from pipeline.store import CONFIG_ATTR_PREFIX, open_run, publish
+from pipeline.progress import progress
+from pipeline.readers import MovieBroken, Selection, open_movie, parse_frames
+from pipeline.store import CONFIG_ATTR_PREFIX, file_fingerprint, open_run, publish, write_stage
+
+DETECT_DEFAULTS = Path(__file__).resolve().parents[1] / "configs" / "detect.toml"
 
 
 def _add_info_arguments(parser: argparse.ArgumentParser) -> None:
@@ -61,7 +71,53 @@ def _run_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_detect_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("movie", metavar="MOVIE", help="movie file (.avi .mp4 .mov .tif .h5) or a folder of images")
+    parser.add_argument("-o", "--output", required=True, metavar="RUN.h5", help="run file to write (or add to)")
+    parser.add_argument("--diameter-px", type=float, help="sphere diameter in pixels (overrides diameter_px)")
+    parser.add_argument("--frames", metavar="A:B", help="frame range, e.g. 0:100 (default: all)")
+
+
+def _run_detect(args: argparse.Namespace) -> int:
+    target = output_path(args.output)
+    data = merge(read_toml(DETECT_DEFAULTS), read_toml(args.config) if args.config else {})
+    data = merge(data, parse_overrides(args.overrides))
+    start, stop = parse_frames(args.frames)
+    movie = open_movie(args.movie, Selection(start=start, stop=stop))
+    with movie:
+        diameter = args.diameter_px or movie.attrs.get("diameter_px")
+        if diameter is not None:
+            data["diameter_px"] = float(diameter)
+        config = build(DetectConfig, data, source=args.config or DETECT_DEFAULTS)
+        if movie.colour and not args.quiet:
+            print(f"note: {args.movie} is in colour; frames are converted to grey", file=sys.stderr)
+        locator = Locator(config)
+        tables: list[pd.DataFrame] = []
+        broken: MovieBroken | None = None
+        try:
+            for index, frame in progress(movie, total=len(movie), desc="detect", quiet=args.quiet):
+                table = locator.locate(frame)
+                table.insert(0, "frame", np.full(len(table), index, dtype=np.int64))
+                tables.append(table)
+        except MovieBroken as error:
+            broken = error
+    detections = pd.concat(tables, ignore_index=True) if tables else pd.DataFrame({"frame": np.zeros(0, np.int64)})
+    source = file_fingerprint(args.movie) if Path(args.movie).is_file() else {"input_path": str(args.movie)}
+    attrs = {**source, "diameter_px": config.diameter_px, "detected_frames": len(tables)}
+    if "fps" in movie.attrs:
+        attrs["fps"] = movie.attrs["fps"]
+    write_stage(target, "detections", {"detections": detections}, attrs=attrs, config_toml=to_toml(to_mapping(config)))
+    if broken is not None:
+        raise InputError(
+            broken.source, f"{broken.problem}; the detections of the {len(tables)} frames before it are in {target}"
+        )
+    if not args.quiet:
+        print(f"detected {len(detections)} spheres in {len(tables)} frames of {args.movie}; wrote {target}")
+    return 0
+
+
 COMMANDS = (
+    Command("detect", "find and fit every sphere in every frame of a movie", _add_detect_arguments, _run_detect),
     Command("info", "show what a run file holds: attributes, stages, tables", _add_info_arguments, _run_info, False),
     Command("export", "write one table of a run file to CSV or Parquet", _add_export_arguments, _run_export, False),
 )

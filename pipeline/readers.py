@@ -82,6 +82,9 @@ class MovieReader(ABC):
     path, frame_count, shape, dtype, colour
         The file, its total number of frames, the selected region's (height, width), the pixel type, and whether the
         file stores colour (converted to grey on reading).
+    attrs
+        What the file says of itself: ``fps`` (video containers, HDF5 stacks), and ``diameter_px`` and ``mm_per_px``
+        when an HDF5 stack carries them.
     """
 
     def __init__(self, path: Path, frame_count: int, shape: tuple[int, int], dtype: np.dtype, colour: bool) -> None:
@@ -91,6 +94,7 @@ class MovieReader(ABC):
         self.dtype = np.dtype(dtype)
         self.colour = colour
         self.selection = Selection()
+        self.attrs: dict[str, float] = {}
         self._resources: list = []
 
     def select(self, selection: Selection) -> MovieReader:
@@ -160,6 +164,7 @@ class _VideoReader(MovieReader):
         if not capture.isOpened():
             raise InputError(path, "is not a video OpenCV can open (corrupt, empty or not a movie)")
         count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
+        fps = float(capture.get(cv2.CAP_PROP_FPS))
         ok, first = capture.read()
         capture.release()
         if not ok or first is None:
@@ -170,6 +175,8 @@ class _VideoReader(MovieReader):
             np.array_equal(first[..., 0], first[..., 1]) and np.array_equal(first[..., 1], first[..., 2])
         )
         super().__init__(path, count, first.shape[:2], first.dtype, colour)
+        if fps > 0:
+            self.attrs["fps"] = fps
 
     def _frames(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
         capture = cv2.VideoCapture(str(self.path), cv2.CAP_FFMPEG)
@@ -229,6 +236,9 @@ class _Hdf5Reader(MovieReader):
         count, height, width = self._frames_set.shape
         super().__init__(path, count, (height, width), self._frames_set.dtype, False)
         self._resources.append(self._file)
+        for key in ("fps", "diameter_px", "mm_per_px"):
+            if key in self._frames_set.attrs:
+                self.attrs[key] = float(self._frames_set.attrs[key])
 
     def _frames(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
         for index in range(start, stop):

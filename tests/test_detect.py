@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from pipeline.cli import main
 from pipeline.config import build, read_toml
 from pipeline.detect import COLUMNS, DetectConfig, Locator
+from pipeline.store import open_run
 from synthetic.render import Camera, FrameInput, frame_inputs
 from synthetic.simulate import simulate
 from tests.conftest import ROOT, small_scene
@@ -67,3 +69,75 @@ def test_a_sphere_beside_one_cut_by_the_frame_edge_is_fitted(rendered):
     assert np.isfinite(table.to_numpy()).all()
     centre = table[(table.x - 100.3).abs() < 1]
     assert len(centre) == 1 and abs(centre.x.iloc[0] - 100.3) < 0.05 and abs(centre.y.iloc[0] - 200.6) < 0.05
+
+
+@pytest.fixture(scope="module")
+def movie(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("detect")
+    truth, avi = folder / "truth.h5", folder / "movie.avi"
+    args = [
+        "simulate",
+        str(ROOT / "configs" / "scenes" / "small.toml"),
+        "-o",
+        str(truth),
+        "--frames",
+        "6",
+        "--quiet",
+        "--set",
+        "run.equilibration_min_s=0.02",
+        "--set",
+        "run.steady_tolerance=0.2",
+    ]
+    assert main(args) == 0
+    assert main(["render", str(truth), "-o", str(avi), "--quiet", "--no-crlb"]) == 0
+    return truth, avi
+
+
+def test_detect_adds_detections_beside_the_truth(movie, tmp_path):
+    truth, avi = movie
+    run_file = tmp_path / "run.h5"
+    run_file.write_bytes(truth.read_bytes())
+    assert main(["detect", str(avi), "-o", str(run_file), "--frames", "1:5", "--quiet"]) == 0
+    run = open_run(run_file)
+    detections = run.table("detections")
+    assert list(detections.columns) == ["frame", *COLUMNS]
+    assert sorted(detections.frame.unique()) == [1, 2, 3, 4] and np.isfinite(detections.to_numpy()).all()
+    assert run.has_table("truth") and run.attrs["fps"] == 840.0
+    per_frame = detections.groupby("frame").size()
+    assert per_frame.between(100, 250).all()
+
+
+def test_detect_keeps_the_frames_before_a_truncation(movie, tmp_path, capsys):
+    _, avi = movie
+    cut = tmp_path / "cut.avi"
+    data = avi.read_bytes()
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    out = tmp_path / "run.h5"
+    assert main(["detect", str(cut), "-o", str(out), "--quiet"]) == 2
+    message = capsys.readouterr().err.strip().splitlines()
+    assert len(message) == 1 and str(cut) in message[0] and "at frame" in message[0]
+    frames = open_run(out).table("detections").frame.unique()
+    broken_at = int(message[0].split("at frame ")[1].split()[0])
+    assert sorted(frames) == list(range(broken_at)) and broken_at >= 1
+
+
+@pytest.mark.parametrize(
+    ("content", "extra", "problem"),
+    [
+        (b"", [], "is empty (0 bytes)"),
+        (b"not a movie" * 100, [], "is not a video"),
+        (None, ["--frames", "4:99"], "has 6 frames"),
+    ],
+)
+def test_detect_bad_input_exits_2_and_leaves_the_output(movie, tmp_path, capsys, content, extra, problem):
+    _, avi = movie
+    source = avi
+    if content is not None:
+        source = tmp_path / "bad.avi"
+        source.write_bytes(content)
+    out = tmp_path / "run.h5"
+    out.write_bytes(b"")  # an existing file that must stay as it is
+    assert main(["detect", str(source), "-o", str(out), *extra]) == 2
+    message = capsys.readouterr().err.strip().splitlines()
+    assert len(message) == 1 and problem in message[0]
+    assert out.read_bytes() == b""

@@ -1,0 +1,139 @@
+"""Validation of the analysis against ground truth: ``grainpipe validate RUN.h5 --truth TRUTH.h5``.
+
+Detections are matched to the truth of the same frame: each true sphere takes the nearest detection within D/2, and
+a detection claimed twice goes to the nearer sphere. Figures count the spheres whose centre lies at least D/2 inside
+the frame (the others are partly outside it):
+
+* recall (true spheres matched) and precision (detections that match a true sphere);
+* per axis: bias (mean error), RMS error, the median of |error| / CRLB (an efficient estimator gives 0.674), and the
+  ratio of the RMS of ``ep`` to the RMS error (1 when ``ep`` is calibrated);
+* pixel locking: a χ² test that the fractional parts of the detected positions are uniform (10 bins).
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from scipy.spatial import cKDTree
+from scipy.stats import chisquare
+
+from pipeline.cli import Command
+from pipeline.errors import InputError
+from pipeline.store import open_run
+
+
+@dataclass(frozen=True)
+class Matches:
+    """Matched pairs of one validation: truth rows and detection rows, aligned."""
+
+    truth: pd.DataFrame
+    detections: pd.DataFrame
+    true_inside: int
+    detected_inside: int
+
+
+def match(detections: pd.DataFrame, truth: pd.DataFrame, diameter_px: float, shape: tuple[int, int]) -> Matches:
+    """Pair every true sphere with the nearest detection of its frame within D/2 (see the module's docstring)."""
+    height, width = shape
+    margin = diameter_px / 2.0
+
+    def inside(table: pd.DataFrame) -> np.ndarray:
+        return (
+            (table.x >= margin)
+            & (table.x <= width - 1 - margin)
+            & (table.y >= margin)
+            & (table.y <= height - 1 - margin)
+        ).to_numpy()
+
+    pairs_truth, pairs_detected = [], []
+    true_inside = int(inside(truth).sum())
+    detected_inside = int(inside(detections).sum())
+    by_frame = dict(tuple(detections.groupby("frame")))
+    for frame, spheres in truth.groupby("frame"):
+        found = by_frame.get(frame)
+        if found is None or not len(found):
+            continue
+        distance, nearest = cKDTree(found[["x", "y"]].to_numpy()).query(
+            spheres[["x", "y"]].to_numpy(), distance_upper_bound=margin
+        )
+        hit = np.isfinite(distance)
+        order = np.argsort(distance[hit], kind="stable")
+        chosen = nearest[hit][order]
+        first = np.unique(chosen, return_index=True)[1]
+        keep = order[first]
+        pairs_truth.append(spheres.index.to_numpy()[np.flatnonzero(hit)[keep]])
+        pairs_detected.append(found.index.to_numpy()[nearest[hit][keep]])
+    truth_rows = truth.loc[np.concatenate(pairs_truth)] if pairs_truth else truth.iloc[:0]
+    detected_rows = detections.loc[np.concatenate(pairs_detected)] if pairs_detected else detections.iloc[:0]
+    return Matches(
+        truth_rows.reset_index(drop=True), detected_rows.reset_index(drop=True), true_inside, detected_inside
+    )
+
+
+def figures(matches: Matches, diameter_px: float, shape: tuple[int, int]) -> dict[str, float]:
+    """The validation figures of :func:`match`'s pairs, as a flat mapping."""
+    height, width = shape
+    margin = diameter_px / 2.0
+    truth, found = matches.truth, matches.detections
+    inside = (
+        (truth.x >= margin) & (truth.x <= width - 1 - margin) & (truth.y >= margin) & (truth.y <= height - 1 - margin)
+    ).to_numpy()
+    found_inside = (
+        (found.x >= margin) & (found.x <= width - 1 - margin) & (found.y >= margin) & (found.y <= height - 1 - margin)
+    ).to_numpy()
+    result = {
+        "recall": inside.sum() / max(matches.true_inside, 1),
+        "precision": found_inside.sum() / max(matches.detected_inside, 1),
+        "matched": float(inside.sum()),
+    }
+    for axis in ("x", "y"):
+        error = (found[axis] - truth[axis]).to_numpy()[inside]
+        result[f"bias_{axis}"] = float(error.mean()) if len(error) else np.nan
+        result[f"rms_{axis}"] = float(np.sqrt(np.mean(error**2))) if len(error) else np.nan
+        bound = f"crlb_{axis}"
+        if bound in truth and len(error):
+            result[f"median_error_over_crlb_{axis}"] = float(np.median(np.abs(error) / truth[bound].to_numpy()[inside]))
+        if "ep" in found and len(error) and result[f"rms_{axis}"] > 0:
+            result[f"ep_over_error_{axis}"] = float(
+                np.sqrt(np.mean(found.ep.to_numpy()[inside] ** 2)) / result[f"rms_{axis}"]
+            )
+        fraction = np.mod(found[axis].to_numpy()[inside], 1.0)
+        counts = np.histogram(fraction, bins=10, range=(0.0, 1.0))[0]
+        result[f"locking_p_{axis}"] = float(chisquare(counts).pvalue) if counts.sum() >= 50 else np.nan
+    return result
+
+
+def _add_validate_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run", metavar="RUN.h5", help="run file with detections")
+    parser.add_argument("--truth", metavar="TRUTH.h5", help="run file with the ground truth (default: RUN.h5 itself)")
+
+
+def _run_validate(args: argparse.Namespace) -> int:
+    run = open_run(args.run)
+    if not run.has_table("detections"):
+        raise InputError(args.run, "has no detections to validate (run grainpipe detect first)")
+    truth_file = open_run(args.truth or args.run)
+    if not truth_file.has_table("truth"):
+        raise InputError(truth_file.path, "has no ground truth (write one with grainpipe simulate)")
+    diameter = float(truth_file.attrs["diameter_px"])
+    width, height = (int(v) for v in truth_file.attrs["sensor_px"])
+    truth = truth_file.table("truth")
+    detections = run.table("detections")
+    truth = truth[truth.frame.isin(detections.frame.unique())]
+    result = figures(match(detections, truth, diameter, (height, width)), diameter, (height, width))
+    print(f"validation of {args.run} against {truth_file.path} ({detections.frame.nunique()} frames)")
+    for key, value in result.items():
+        print(f"  {key}: {value:.6g}")
+    return 0
+
+
+VALIDATE = Command(
+    "validate",
+    "compare detections with the ground truth: recall, precision, error against the Cramér–Rao bound, pixel locking",
+    _add_validate_arguments,
+    _run_validate,
+    takes_config=False,
+)

@@ -13,7 +13,7 @@ import pandas as pd
 
 from pipeline.cli import Command, output_path
 from pipeline.config import build, merge, parse_overrides, read_toml, to_mapping, to_toml
-from pipeline.detect import DetectConfig, Locator
+from pipeline.detect import COLUMNS, DetectConfig, Locator
 from pipeline.errors import InputError
 from pipeline.progress import progress
 from pipeline.readers import MovieBroken, Selection, open_movie, parse_frames
@@ -101,7 +101,8 @@ def _run_detect(args: argparse.Namespace) -> int:
                 tables.append(table)
         except MovieBroken as error:
             broken = error
-    detections = pd.concat(tables, ignore_index=True) if tables else pd.DataFrame({"frame": np.zeros(0, np.int64)})
+    empty = pd.DataFrame({"frame": np.zeros(0, np.int64), **{name: np.zeros(0) for name in COLUMNS}})
+    detections = pd.concat(tables, ignore_index=True) if tables else empty
     source = file_fingerprint(args.movie) if Path(args.movie).is_file() else {"input_path": str(args.movie)}
     attrs = {**source, "diameter_px": config.diameter_px, "detected_frames": len(tables)}
     if "fps" in movie.attrs:

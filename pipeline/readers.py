@@ -41,7 +41,7 @@ class MovieBroken(InputError):
 
     def __init__(self, source: str | os.PathLike[str], frame: int, problem: str) -> None:
         self.frame = frame
-        super().__init__(source, f"{problem} at frame {frame} ({frame} frames read before it)")
+        super().__init__(source, f"{problem} at frame {frame}")
 
 
 @dataclass(frozen=True)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -117,7 +119,8 @@ def test_detect_keeps_the_frames_before_a_truncation(movie, tmp_path, capsys):
     message = capsys.readouterr().err.strip().splitlines()
     assert len(message) == 1 and str(cut) in message[0] and "at frame" in message[0]
     frames = open_run(out).table("detections").frame.unique()
-    broken_at = int(message[0].split("at frame ")[1].split()[0])
+    broken_at = int(re.search(r"at frame (\d+)", message[0]).group(1))
+    assert f"the detections of the {broken_at} frames before it are in {out}" in message[0]
     assert sorted(frames) == list(range(broken_at)) and broken_at >= 1
 
 

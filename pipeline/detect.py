@@ -2,7 +2,8 @@
 
 Method (after the convolution-based least-squares method of the authors' lab, M. D. Shattuck, Levich Institute):
 
-1. **Levels.** The plate level B and the sphere level are the 5th and 99.5th percentiles of the frame.
+1. **Levels.** The plate level B and the sphere level start as the 5th and 99.5th percentiles of the frame; B is
+   refitted by linear least squares at every step of the fit.
 2. **Candidates.** Local maxima of the frame smoothed with a Gaussian of σ = ``smoothing_diameters`` · D, at least
    ``separation_diameters`` · D apart, brighter than B + ``threshold`` × (sphere level − B); sub-pixel start by a
    parabola through the maximum and its neighbours.
@@ -202,11 +203,21 @@ class Locator:
 
     def _fit(
         self, image: np.ndarray, plate: float, xs: np.ndarray, ys: np.ndarray, amps: np.ndarray, iterations: int
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``iterations`` block-Jacobi Gauss–Newton steps of every sphere against the whole frame's model."""
+    ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``iterations`` block-Jacobi Gauss–Newton steps of every sphere against the whole frame's model.
+
+        Each step first refits the plate level B by linear least squares: the model is μ = B T + S, with T the
+        plate's transmittance Π(1 − α) and S the spheres' light, so B = Σ T (I − S) / Σ T². A percentile is a
+        poor plate level in a dense packing, where the plate shows only in small gaps.
+        """
         variances = np.full((len(xs), 2), np.inf)
         for _ in range(iterations):
-            residual = image - self.model(image.shape, plate, xs, ys, amps)
+            spheres = self.model(image.shape, 0.0, xs, ys, amps)
+            transmittance = self.model(image.shape, 1.0, xs, ys, np.zeros_like(amps))
+            weight = float(np.sum(transmittance * transmittance, dtype=np.float64))
+            if weight > 1.0:
+                plate = float(np.sum(transmittance * (image - spheres), dtype=np.float64) / weight)
+            residual = image - spheres - plate * transmittance
             steps, variances = _gauss_newton(
                 residual,
                 plate,
@@ -223,7 +234,7 @@ class Locator:
             # Keep steps within a pixel: the linearization holds over the edge width, not beyond.
             steps[:, :2] = np.clip(steps[:, :2], -1.0, 1.0)
             xs, ys, amps = xs + steps[:, 0], ys + steps[:, 1], amps + steps[:, 2]
-        return xs, ys, amps, variances
+        return plate, xs, ys, amps, variances
 
     def locate(self, frame: np.ndarray) -> pd.DataFrame:
         """Detect and fit every sphere of one frame; a table with the columns of :data:`COLUMNS`."""
@@ -239,7 +250,7 @@ class Locator:
         # Half the steps, then spheres the model still misses (most often those cut by the frame's edge, whose
         # unmodelled light would pull their neighbours) are added from the residual, then the other half.
         first = max(1, self.config.iterations // 2)
-        xs, ys, amps, variances = self._fit(image, plate, xs, ys, amps, first)
+        plate, xs, ys, amps, variances = self._fit(image, plate, xs, ys, amps, first)
         residual = image - self.model(image.shape, plate, xs, ys, amps)
         extra_x, extra_y = self.candidates(residual, 0.0, 0.3 * (top - plate), known=np.column_stack([xs, ys]))
         if len(extra_x):
@@ -251,7 +262,7 @@ class Locator:
             xs, ys = np.concatenate([xs, extra_x]), np.concatenate([ys, extra_y])
             amps = np.concatenate([amps, np.full(len(extra_x), top)])
             start_x, start_y = np.concatenate([start_x, extra_x]), np.concatenate([start_y, extra_y])
-        xs, ys, amps, variances = self._fit(image, plate, xs, ys, amps, max(1, self.config.iterations - first))
+        plate, xs, ys, amps, variances = self._fit(image, plate, xs, ys, amps, max(1, self.config.iterations - first))
         limit = 0.5 * self.config.diameter_px
         moved = np.hypot(xs - start_x, ys - start_y)
         good = np.isfinite(xs) & np.isfinite(ys) & (moved < limit) & (amps > plate)

@@ -13,6 +13,19 @@ ROOT = Path(__file__).resolve().parents[1]
 SCENES = ROOT / "configs" / "scenes"
 
 
+QUICK_START = ("--set", "run.equilibration_min_s=0.02", "--set", "run.steady_tolerance=0.2")
+"""CLI options that let a short test simulation stop equilibrating early (its statistics do not matter)."""
+
+
+def simulate_truth(path: Path, frames: int, *options: str) -> Path:
+    """Write a short truth file of the small cell with ``grainpipe simulate``; returns its path."""
+    from pipeline.cli import main
+
+    args = ["simulate", str(SCENES / "small.toml"), "-o", str(path), "--frames", str(frames), "--quiet"]
+    assert main([*args, *QUICK_START, *options]) == 0
+    return path
+
+
 def small_scene(*overrides: str) -> Scene:
     return load_scene(SCENES / "small.toml", overrides=list(overrides))
 

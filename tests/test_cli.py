@@ -10,9 +10,9 @@ import pytest
 
 from pipeline.cli import discover_commands, main
 from pipeline.store import open_run
-from tests.conftest import SCENES
+from tests.conftest import QUICK_START, SCENES
 
-QUICK = ["--set", "run.frames=5", "--set", "run.equilibration_min_s=0.02", "--set", "run.steady_tolerance=0.2"]
+QUICK = ["--set", "run.frames=5", *QUICK_START]
 
 
 def grainpipe(*args: str) -> subprocess.CompletedProcess:

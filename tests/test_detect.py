@@ -14,7 +14,7 @@ from pipeline.detect import COLUMNS, DetectConfig, Locator
 from pipeline.store import open_run
 from synthetic.render import Camera, FrameInput, frame_inputs
 from synthetic.simulate import simulate
-from tests.conftest import ROOT, small_scene
+from tests.conftest import ROOT, simulate_truth, small_scene
 
 
 def config(**changes) -> DetectConfig:
@@ -77,20 +77,7 @@ def test_a_sphere_beside_one_cut_by_the_frame_edge_is_fitted(rendered):
 def movie(tmp_path_factory):
     folder = tmp_path_factory.mktemp("detect")
     truth, avi = folder / "truth.h5", folder / "movie.avi"
-    args = [
-        "simulate",
-        str(ROOT / "configs" / "scenes" / "small.toml"),
-        "-o",
-        str(truth),
-        "--frames",
-        "6",
-        "--quiet",
-        "--set",
-        "run.equilibration_min_s=0.02",
-        "--set",
-        "run.steady_tolerance=0.2",
-    ]
-    assert main(args) == 0
+    simulate_truth(truth, 6)
     assert main(["render", str(truth), "-o", str(avi), "--quiet", "--no-crlb"]) == 0
     return truth, avi
 

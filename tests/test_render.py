@@ -16,7 +16,7 @@ from pipeline.cli import main
 from pipeline.particle_model import Look, build_templates, draw_sphere
 from pipeline.store import open_run, write_stage
 from synthetic.render import Camera, FrameInput, illumination_map
-from tests.conftest import SCENES, small_scene
+from tests.conftest import simulate_truth, small_scene
 
 QUIET = ("effects.shot_noise=false", "effects.read_noise=false", "optics.background_e=0")
 FLOAT = ("effects.quantization=false", "effects.saturation=false")
@@ -212,23 +212,7 @@ def test_same_seed_same_frames_other_frame_other_noise():
 @pytest.fixture(scope="module")
 def short_truth(tmp_path_factory):
     path = tmp_path_factory.mktemp("render") / "truth.h5"
-    args = [
-        "simulate",
-        str(SCENES / "small.toml"),
-        "-o",
-        str(path),
-        "--phi",
-        "0.5",
-        "--frames",
-        "4",
-        "--quiet",
-        "--set",
-        "run.equilibration_min_s=0.02",
-        "--set",
-        "run.steady_tolerance=0.2",
-    ]
-    assert main(args) == 0
-    return path
+    return simulate_truth(path, 4, "--phi", "0.5")
 
 
 @pytest.mark.parametrize("suffix", [".avi", ".tif", ".h5"])

@@ -1,9 +1,10 @@
 """The ``grainpipe`` command line: one subcommand per stage.
 
-Subcommands are :class:`Command` objects. The analysis side's own (``info``, ``export``, ...) are listed here; other
-packages add theirs through the ``grainpipe.commands`` entry-point group, so this package never imports them.
-Every subcommand takes ``--config FILE``, ``--set key=value`` (repeatable) and ``--quiet``, and exits 0 on success
-and 2 on bad input with one line on standard error that names the file and the problem.
+Subcommands are :class:`Command` objects. The analysis side's own (``detect``, ``info``, ``export``) are listed in
+:mod:`pipeline.commands`; other packages add theirs through the ``grainpipe.commands`` entry-point group, so this
+package never imports them. Every subcommand takes ``--quiet``, those with a configuration also ``--config FILE``
+and ``--set key=value`` (repeatable); each exits 0 on success and 2 on bad input with one line on standard error
+that names the file and the problem.
 """
 
 from __future__ import annotations

@@ -102,10 +102,6 @@ class Templates:
     dadx: np.ndarray
     dady: np.ndarray
 
-    @property
-    def size(self) -> int:
-        return self.f.shape[-1]
-
 
 @functools.lru_cache(maxsize=8)
 def build_templates(look: Look, supersample: int, phases: int = PHASES, centre: int = 0) -> Templates:

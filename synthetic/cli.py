@@ -11,7 +11,7 @@ from pipeline.cli import Command, output_path
 from pipeline.config import build, merge, parse_overrides, parse_toml, read_toml, to_mapping
 from pipeline.errors import InputError
 from pipeline.progress import progress
-from pipeline.store import CONFIG_ATTR_PREFIX, file_fingerprint, open_run, write_stage
+from pipeline.store import CONFIG_ATTR_PREFIX, RunFile, file_fingerprint, open_run, write_stage
 from synthetic.movie import AVI_CODECS, MovieWriter, check_movie_target
 from synthetic.render import Camera, render_movie
 from synthetic.scene import Scene, load_scene
@@ -92,7 +92,7 @@ def _lookup(mapping: dict, dotted: str) -> object:
     return node
 
 
-def render_scene(truth_path: str, config: str | None, overrides: list[str]) -> Scene:
+def render_scene(run: RunFile, config: str | None, overrides: list[str]) -> Scene:
     """The scene a truth file was simulated with, with the camera, optics and effects changed as asked.
 
     Raises
@@ -100,7 +100,7 @@ def render_scene(truth_path: str, config: str | None, overrides: list[str]) -> S
     InputError
         If the file has no truth, or an override changes what the simulation fixed or is invalid.
     """
-    run = open_run(truth_path)
+    truth_path = run.path
     if not run.has_table("truth") or run.config("truth") is None:
         raise InputError(truth_path, "has no ground truth to render (write one with grainpipe simulate)")
     recorded = parse_toml(run.config("truth"), truth_path)
@@ -115,10 +115,10 @@ def render_scene(truth_path: str, config: str | None, overrides: list[str]) -> S
 
 def _run_render(args: argparse.Namespace) -> int:
     target = output_path(args.output)
-    scene = render_scene(args.truth, args.config, args.overrides)
+    run = open_run(args.truth)
+    scene = render_scene(run, args.config, args.overrides)
     camera_dtype = Camera.output_dtype(scene)
     check_movie_target(target, camera_dtype, args.codec)
-    run = open_run(args.truth)
     truth = run.table("truth")
     started = time.perf_counter()
     attrs = {

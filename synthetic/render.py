@@ -57,6 +57,7 @@ from pipeline.particle_model import (
 )
 from pipeline.progress import NoProgress
 from synthetic.scene import Optics, Scene
+from synthetic.simulate import height_levels_mm
 
 SLOPE_TAIL = 1e-5
 """Template derivatives below this fraction of their largest value are left out of the Fisher information (their
@@ -318,11 +319,7 @@ class Camera:
         """Apparent-size factors of the sphere images: one, or one per height level with out-of-plane motion."""
         if not self.scene.effects.out_of_plane:
             return np.array([1.0])
-        from synthetic.simulate import HEIGHT_LEVELS
-
-        diameter = self.scene.particles.diameter_mm
-        heights = np.linspace(diameter / 2, self.scene.cell.gap_diameters * diameter - diameter / 2, HEIGHT_LEVELS)
-        return 1.0 + self.scene.optics.depth_size_per_mm * (heights - self.z_middle_mm)
+        return 1.0 + self.scene.optics.depth_size_per_mm * (height_levels_mm(self.scene) - self.z_middle_mm)
 
     def _plate(self) -> np.ndarray:
         level = self.scene.optics.background_e
@@ -356,10 +353,7 @@ class Camera:
         else:
             order = np.argsort(frame.z, kind="stable")
             amps = amps * (1.0 + self.scene.optics.depth_brightness_per_mm * (frame.z - self.z_middle_mm))
-            heights = np.linspace(0.0, 1.0, len(self.level_scales))
-            span = self.scene.cell.gap_diameters * self.scene.particles.diameter_mm - self.scene.particles.diameter_mm
-            relative = (frame.z - self.scene.particles.diameter_mm / 2) / span if span > 0 else np.zeros(len(frame.z))
-            kinds = np.abs(relative[:, None] - heights[None, :]).argmin(axis=1)
+            kinds = np.abs(frame.z[:, None] - height_levels_mm(self.scene)[None, :]).argmin(axis=1)
         return order, amps, kinds
 
     def _scratch(self, name: str, shape: tuple[int, ...]) -> np.ndarray:

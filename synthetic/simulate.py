@@ -153,8 +153,7 @@ class DrivenLayer:
         self.out_of_plane = scene.effects.out_of_plane
         if self.out_of_plane:
             diameter = scene.particles.diameter_mm
-            gap = scene.cell.gap_diameters * diameter
-            self.heights_mm = np.linspace(diameter / 2.0, gap - diameter / 2.0, HEIGHT_LEVELS)
+            self.heights_mm = height_levels_mm(scene)
             rise = self.heights_mm[:, None] - self.heights_mm[None, :]
             self.contact_mm = np.sqrt(diameter**2 - rise**2)  # in-plane contact distance between two levels
             self.level = rng.integers(0, HEIGHT_LEVELS, self.n)
@@ -307,6 +306,13 @@ class DrivenLayer:
         batch.get_space_bodies(self.space, self._state_fields, self._state)
         records = np.frombuffer(self._state.float_buf(), dtype=np.float64).reshape(self.n_records, 4)
         return records[: self.n, 0:2].copy(), records[: self.n, 2:4] * MS_PER_S
+
+
+def height_levels_mm(scene: Scene) -> np.ndarray:
+    """The :data:`HEIGHT_LEVELS` heights (mm above the bottom plate) a sphere's centre takes with out-of-plane
+    motion: D/2 to gap − D/2 in equal steps."""
+    diameter = scene.particles.diameter_mm
+    return np.linspace(diameter / 2.0, scene.cell.gap_diameters * diameter - diameter / 2.0, HEIGHT_LEVELS)
 
 
 def cell_wall(scene: Scene, static_body: pymunk.Body, rng: np.random.Generator) -> list[pymunk.Shape]:

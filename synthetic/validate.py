@@ -35,22 +35,20 @@ class Matches:
     detected_inside: int
 
 
+def _inside(table: pd.DataFrame, margin: float, shape: tuple[int, int]) -> np.ndarray:
+    """Rows whose centre lies at least ``margin`` px inside a frame of ``shape`` (height, width)."""
+    height, width = shape
+    x, y = table.x.to_numpy(), table.y.to_numpy()
+    return (x >= margin) & (x <= width - 1 - margin) & (y >= margin) & (y <= height - 1 - margin)
+
+
 def match(detections: pd.DataFrame, truth: pd.DataFrame, diameter_px: float, shape: tuple[int, int]) -> Matches:
     """Pair every true sphere with the nearest detection of its frame within D/2 (see the module's docstring)."""
-    height, width = shape
     margin = diameter_px / 2.0
 
-    def inside(table: pd.DataFrame) -> np.ndarray:
-        return (
-            (table.x >= margin)
-            & (table.x <= width - 1 - margin)
-            & (table.y >= margin)
-            & (table.y <= height - 1 - margin)
-        ).to_numpy()
-
     pairs_truth, pairs_detected = [], []
-    true_inside = int(inside(truth).sum())
-    detected_inside = int(inside(detections).sum())
+    true_inside = int(_inside(truth, margin, shape).sum())
+    detected_inside = int(_inside(detections, margin, shape).sum())
     by_frame = dict(tuple(detections.groupby("frame")))
     for frame, spheres in truth.groupby("frame"):
         found = by_frame.get(frame)
@@ -75,15 +73,10 @@ def match(detections: pd.DataFrame, truth: pd.DataFrame, diameter_px: float, sha
 
 def figures(matches: Matches, diameter_px: float, shape: tuple[int, int]) -> dict[str, float]:
     """The validation figures of :func:`match`'s pairs, as a flat mapping."""
-    height, width = shape
     margin = diameter_px / 2.0
     truth, found = matches.truth, matches.detections
-    inside = (
-        (truth.x >= margin) & (truth.x <= width - 1 - margin) & (truth.y >= margin) & (truth.y <= height - 1 - margin)
-    ).to_numpy()
-    found_inside = (
-        (found.x >= margin) & (found.x <= width - 1 - margin) & (found.y >= margin) & (found.y <= height - 1 - margin)
-    ).to_numpy()
+    inside = _inside(truth, margin, shape)
+    found_inside = _inside(found, margin, shape)
     result = {
         "recall": inside.sum() / max(matches.true_inside, 1),
         "precision": found_inside.sum() / max(matches.detected_inside, 1),

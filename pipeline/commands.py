@@ -15,11 +15,16 @@ from pipeline.cli import Command, output_path
 from pipeline.config import build, merge, parse_overrides, read_toml, to_mapping, to_toml
 from pipeline.detect import COLUMNS, DetectConfig, Locator
 from pipeline.errors import InputError
+from pipeline.link import LinkConfig, Tracker
 from pipeline.progress import progress
 from pipeline.readers import MovieBroken, Selection, open_movie, parse_frames
-from pipeline.store import CONFIG_ATTR_PREFIX, file_fingerprint, open_run, publish, write_stage
+from pipeline.store import CONFIG_ATTR_PREFIX, StreamedTable, file_fingerprint, open_run, publish, write_stage
 
-DETECT_DEFAULTS = Path(__file__).resolve().parents[1] / "configs" / "detect.toml"
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+DETECT_DEFAULTS = CONFIGS / "detect.toml"
+LINK_DEFAULTS = CONFIGS / "link.toml"
+TABLE_SUFFIXES = (".csv", ".parquet")
+ROWS_PER_CHUNK = 1 << 16
 
 
 def _add_info_arguments(parser: argparse.ArgumentParser) -> None:
@@ -117,8 +122,144 @@ def _run_detect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_link_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "input",
+        metavar="RUN.h5|TABLE",
+        help="run file with detections, or a .csv/.parquet table with columns frame, x, y (px)",
+    )
+    parser.add_argument("-o", "--output", metavar="RUN.h5", help="run file to write (default: the input run file)")
+    parser.add_argument(
+        "--search-range",
+        type=float,
+        metavar="PX",
+        help="largest displacement per frame in px (default: max_speed_diameters_per_s × D / fps)",
+    )
+    parser.add_argument("--memory", type=int, metavar="K", help="frames a sphere may be missed and re-joined")
+    parser.add_argument(
+        "--diameter-px", type=float, metavar="D", help="sphere diameter in px (default: the run file's)"
+    )
+    parser.add_argument("--fps", type=float, help="frame rate (default: the run file's)")
+
+
+def _table_frames(path: Path) -> tuple[dict, object]:
+    """Frames of a user's CSV/Parquet table of detections: (attributes, iterator of (frame, {x, y}))."""
+    try:
+        table = pd.read_csv(path) if path.suffix.lower() == ".csv" else pd.read_parquet(path)
+    except FileNotFoundError:
+        raise InputError(path, "no such file") from None
+    except Exception as error:  # pandas and pyarrow raise many kinds for unreadable files
+        raise InputError(
+            path, f"is not a readable table ({type(error).__name__}: {str(error).splitlines()[0]})"
+        ) from None
+    missing = [column for column in ("frame", "x", "y") if column not in table]
+    if missing:
+        raise InputError(path, f"has no column {', '.join(missing)} (a table of detections needs frame, x, y)")
+    if not np.issubdtype(table.frame.dtype, np.number) or not np.all(np.mod(table.frame.dropna(), 1) == 0):
+        raise InputError(path, "column frame must hold whole numbers")
+    if table.frame.isna().any():
+        raise InputError(path, f"column frame is empty in row {int(np.flatnonzero(table.frame.isna())[0])}")
+    table = table.sort_values("frame", kind="stable")
+    frames = (
+        (int(frame), {"x": part.x.to_numpy(float), "y": part.y.to_numpy(float)})
+        for frame, part in table.groupby("frame", sort=True)
+    )
+    return {"input_path": str(path)}, frames
+
+
+def _run_link(args: argparse.Namespace) -> int:
+    source = Path(args.input)
+    if source.suffix.lower() in TABLE_SUFFIXES:
+        if args.output is None:
+            raise InputError(source, "is a table; give the run file to write with -o RUN.h5")
+        attrs, frames = _table_frames(source)
+        known: dict = {}
+    else:
+        run = open_run(source)
+        if not run.has_table("detections"):
+            raise InputError(source, "has no detections to link (run grainpipe detect first)")
+        frames = run.frames("detections", ["x", "y"])
+        known = run.attrs
+        attrs = {}
+    target = output_path(args.output or args.input)
+    data = merge(read_toml(LINK_DEFAULTS), read_toml(args.config) if args.config else {})
+    data = merge(data, parse_overrides(args.overrides))
+    if args.search_range is not None:
+        if not np.isfinite(args.search_range) or args.search_range <= 0:
+            raise InputError(source, f"--search-range must be a positive number of px, not {args.search_range}")
+        data["search_range_px"] = args.search_range
+    if args.memory is not None:
+        data["memory"] = args.memory
+    config = build(LinkConfig, data, source=args.config or LINK_DEFAULTS)
+    diameter = args.diameter_px or known.get("diameter_px")
+    fps = args.fps or known.get("fps")
+    try:
+        search_range = config.search_range(diameter, fps)
+    except ValueError as error:
+        raise InputError(source, f"{error}: give --search-range PX, or --diameter-px and --fps") from None
+    tracker = Tracker(search_range=search_range, memory=config.memory, predict=config.predict)
+    lengths = np.zeros(0, dtype=np.int64)
+    counts = {"rows": 0, "frames": 0}
+
+    def chunks():
+        nonlocal lengths
+        pending: list[pd.DataFrame] = []
+        held = 0
+        for frame, columns in progress(frames, total=None, desc="link", quiet=args.quiet):
+            positions = np.column_stack([columns["x"], columns["y"]])
+            if not np.isfinite(positions).all():
+                row = int(np.flatnonzero(~np.isfinite(positions).all(axis=1))[0])
+                raise InputError(source, f"frame {frame}: position {row} of the frame is NaN or infinite")
+            ids = tracker.link(frame, positions)
+            if tracker.started > len(lengths):  # grow geometrically: one resize per doubling of the track count
+                lengths = np.concatenate(
+                    [lengths, np.zeros(max(tracker.started, 2 * len(lengths)) - len(lengths), np.int64)]
+                )
+            np.add.at(lengths, ids, 1)
+            pending.append(
+                pd.DataFrame(
+                    {
+                        "frame": np.full(len(ids), frame, np.int64),
+                        "particle": ids,
+                        "x": positions[:, 0],
+                        "y": positions[:, 1],
+                    }
+                )
+            )
+            held += len(ids)
+            counts["rows"] += len(ids)
+            counts["frames"] += 1
+            if held >= ROWS_PER_CHUNK:
+                yield pd.concat(pending, ignore_index=True)
+                pending, held = [], 0
+        yield (
+            pd.concat(pending, ignore_index=True)
+            if pending
+            else pd.DataFrame(
+                {"frame": np.zeros(0, np.int64), "particle": np.zeros(0, np.int64), "x": np.zeros(0), "y": np.zeros(0)}
+            )
+        )
+
+    table = StreamedTable(chunks(), derived={"length": lambda chunk: lengths[chunk.particle.to_numpy()]})
+    attrs = {**attrs, "search_range_px": search_range, "memory": config.memory}
+    if diameter:
+        attrs["diameter_px"] = float(diameter)
+    if fps:
+        attrs["fps"] = float(fps)
+    write_stage(target, "tracks", {"tracks": table}, attrs=attrs, config_toml=to_toml(to_mapping(config)))
+    if not args.quiet:
+        tracks = int(np.count_nonzero(lengths))
+        mean = counts["rows"] / tracks if tracks else 0.0
+        print(
+            f"linked {counts['rows']} detections in {counts['frames']} frames into {tracks} tracks "
+            f"(mean length {mean:.1f} frames, search range {search_range:.2f} px); wrote {target}"
+        )
+    return 0
+
+
 COMMANDS = (
     Command("detect", "find and fit every sphere in every frame of a movie", _add_detect_arguments, _run_detect),
+    Command("link", "link detections into trajectories (tracks table)", _add_link_arguments, _run_link),
     Command("info", "show what a run file holds: attributes, stages, tables", _add_info_arguments, _run_info, False),
     Command("export", "write one table of a run file to CSV or Parquet", _add_export_arguments, _run_export, False),
 )

@@ -20,8 +20,8 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
-from collections.abc import Mapping
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -90,6 +90,47 @@ class RunFile:
             order = [str(column) for column in group.attrs["columns"]]
             return pd.DataFrame({column: group[column][()] for column in order})
 
+    def frames(
+        self, name: str, columns: Iterable[str], rows_per_chunk: int = 1 << 16
+    ) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+        """Stream a table frame by frame: ``(frame, {column: values})`` in increasing frame order.
+
+        Reads ``rows_per_chunk`` rows at a time, so memory is bounded by the chunk and the largest frame, not by the
+        table's length. Frames without rows are not yielded.
+
+        Raises
+        ------
+        InputError
+            If the table is missing, lacks a column, or its ``frame`` column is not sorted.
+        """
+        if name not in self.table_paths:
+            have = ", ".join(self.table_paths) or "none"
+            raise InputError(self.path, f"has no table '{name}' (tables in the file: {have})")
+        columns = list(columns)
+        with _open_for_reading(self.path) as handle:
+            group = handle[self.table_paths[name]]
+            missing = [column for column in ["frame", *columns] if column not in group]
+            if missing:
+                raise InputError(self.path, f"table '{name}' has no column {', '.join(missing)}")
+            rows = int(group.attrs["rows"])
+            carry: dict[str, np.ndarray] = {}
+            previous = None
+            for start in range(0, rows, rows_per_chunk):
+                stop = min(start + rows_per_chunk, rows)
+                block = {column: group[column][start:stop] for column in ["frame", *columns]}
+                if carry:
+                    block = {column: np.concatenate([carry[column], block[column]]) for column in block}
+                frame = block["frame"]
+                if np.any(np.diff(frame) < 0) or (previous is not None and len(frame) and frame[0] < previous):
+                    raise InputError(self.path, f"table '{name}' is not sorted by frame")
+                # the last frame of the block may continue in the next block: keep it for later
+                cut = len(frame) if stop == rows else int(np.searchsorted(frame, frame[-1], side="left"))
+                bounds = np.flatnonzero(np.diff(frame[:cut])) + 1
+                for part in np.split(np.arange(cut), bounds) if cut else []:
+                    previous = int(frame[part[0]])
+                    yield previous, {column: block[column][part[0] : part[-1] + 1] for column in columns}
+                carry = {column: values[cut:] for column, values in block.items()}
+
     def table_rows(self, name: str) -> int:
         """Number of rows of a table, without reading it."""
         with _open_for_reading(self.path) as handle:
@@ -157,10 +198,23 @@ def _plain(value: Any) -> Any:
     return value
 
 
+@dataclass(frozen=True)
+class StreamedTable:
+    """A table written chunk by chunk, for stages whose output is larger than memory should hold.
+
+    ``chunks`` yields DataFrames with the same columns. ``derived`` adds columns known only once every chunk has been
+    produced (a track's length, say): after the last chunk, each function is called on the written table chunk by
+    chunk and returns that chunk's values of its column.
+    """
+
+    chunks: Iterable[pd.DataFrame]
+    derived: Mapping[str, Callable[[pd.DataFrame], np.ndarray]] = field(default_factory=dict)
+
+
 def write_stage(
     path: str | os.PathLike[str],
     stage: str,
-    tables: Mapping[str, pd.DataFrame],
+    tables: Mapping[str, pd.DataFrame | StreamedTable],
     attrs: Mapping[str, Any] | None = None,
     config_toml: str | None = None,
 ) -> None:
@@ -173,8 +227,8 @@ def write_stage(
     stage
         One of :data:`STAGES`. Its group and those of later stages are replaced.
     tables
-        Table name to DataFrame. A single table named like the stage is stored as the stage's group itself
-        (``/truth``); otherwise each table is a subgroup (``/metrics/gofr``).
+        Table name to DataFrame or :class:`StreamedTable`. A single table named like the stage is stored as the
+        stage's group itself (``/truth``); otherwise each table is a subgroup (``/metrics/gofr``).
     attrs
         Root attributes to set (scalars, strings or 1-D arrays).
     config_toml
@@ -226,7 +280,10 @@ def write_stage(
         raise
 
 
-def _write_table(group: h5py.Group, frame: pd.DataFrame) -> None:
+def _write_table(group: h5py.Group, frame: pd.DataFrame | StreamedTable) -> None:
+    if isinstance(frame, StreamedTable):
+        _write_streamed_table(group, frame)
+        return
     group.attrs[TABLE_ATTR] = True
     group.attrs["columns"] = [str(column) for column in frame.columns]
     group.attrs["rows"] = len(frame)
@@ -238,3 +295,44 @@ def _write_table(group: h5py.Group, frame: pd.DataFrame) -> None:
             group.create_dataset(str(column), data=values, chunks=(min(len(values), 1 << 16),), **COMPRESSION)
         else:
             group.create_dataset(str(column), data=values)
+
+
+def _write_streamed_table(group: h5py.Group, table: StreamedTable, rows_per_chunk: int = 1 << 16) -> None:
+    columns: list[str] | None = None
+    rows = 0
+    for chunk in table.chunks:
+        if columns is None:
+            columns = [str(column) for column in chunk.columns]
+            for column in columns:
+                dtype = chunk[column].to_numpy().dtype
+                if dtype.kind == "O":
+                    raise TypeError(f"column {column!r} holds Python objects; tables store numbers only")
+                group.create_dataset(
+                    column, shape=(0,), maxshape=(None,), dtype=dtype, chunks=(rows_per_chunk,), **COMPRESSION
+                )
+        elif [str(column) for column in chunk.columns] != columns:
+            raise ValueError(f"chunk columns {list(chunk.columns)} differ from the first chunk's {columns}")
+        count = len(chunk)
+        for column in columns:
+            dataset = group[column]
+            dataset.resize((rows + count,))
+            dataset[rows:] = chunk[column].to_numpy()
+        rows += count
+    if columns is None:
+        raise ValueError("a streamed table needs at least one chunk (it may be empty) to know its columns")
+    for name, compute in table.derived.items():
+        first = compute(pd.DataFrame({column: group[column][:0] for column in columns}))
+        dataset = group.create_dataset(
+            name,
+            shape=(rows,),
+            maxshape=(None,),
+            dtype=np.asarray(first).dtype,
+            chunks=(rows_per_chunk,),
+            **COMPRESSION,
+        )
+        for start in range(0, rows, rows_per_chunk):
+            stop = min(start + rows_per_chunk, rows)
+            dataset[start:stop] = compute(pd.DataFrame({column: group[column][start:stop] for column in columns}))
+    group.attrs[TABLE_ATTR] = True
+    group.attrs["columns"] = [*columns, *table.derived]
+    group.attrs["rows"] = rows

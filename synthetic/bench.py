@@ -5,6 +5,11 @@ default look and noise, with and without the Cramér–Rao bounds, against the r
 frames from an uncompressed AVI (the anchor); the cost of each effect; and the supersampling knob's cost (template
 build time) against its accuracy (centroid bias and pixel error against a 32 × 32-sample integral).
 
+``grainpipe bench link`` measures the tracker on the whole paper cell at φ = 0.80 (≈ 5800 spheres per frame, true
+positions plus 0.03 px of noise, 840 Hz): milliseconds per frame against ``trackpy.link`` on the same frames with the
+same search range and memory (trackpy comes with the ``bench`` extra), the fraction of links that are correct, a search
+range at which trackpy gives up on its subnetworks, and the cost per frame from 500 to 50 000 spheres (the cell tiled).
+
 ``grainpipe bench simulate`` measures
 
 * the cost of one simulated step of :class:`synthetic.simulate.DrivenLayer` (the bath's kicks through pymunk's batch
@@ -29,9 +34,11 @@ from typing import Any
 
 import cv2
 import numpy as np
+import pandas as pd
 
 from pipeline.cli import Command
 from pipeline.errors import InputError
+from pipeline.link import Tracker
 from pipeline.particle_model import build_templates, draw_sphere
 from synthetic.movie import MovieWriter
 from synthetic.render import Camera, look_for, render_movie
@@ -262,8 +269,134 @@ def supersample_accuracy(scene: Scene, samples: int) -> list[str]:
     return [str(samples), f"{build_s:.2f}", f"{bias:.1e}", f"{100 * error:.3f}"]
 
 
+def cell_trajectories(frames: int, noise_px: float = 0.03) -> tuple[pd.DataFrame, float, float]:
+    """True trajectories of every sphere of the paper cell at φ = 0.80 for ``frames`` frames, in px with Gaussian
+    noise of ``noise_px`` per axis: (table ``frame, sphere, x, y``, D in px, the paper's search range in px)."""
+    scene = load_scene(SCENES / "paper.toml", overrides=["particles.phi=0.8"])
+    layer = dense_layer(scene)
+    rng = np.random.default_rng(scene.seed)
+    rows = []
+    for frame in range(frames):
+        layer.advance_frame()
+        positions = layer.state()[0] / scene.mm_per_px + rng.normal(0.0, noise_px, (layer.n, 2))
+        rows.append(
+            pd.DataFrame({"frame": frame, "sphere": np.arange(layer.n), "x": positions[:, 0], "y": positions[:, 1]})
+        )
+    diameter = scene.diameter_px
+    return pd.concat(rows, ignore_index=True), diameter, 420.0 * diameter / scene.camera.fps
+
+
+def tile(table: pd.DataFrame, copies: int, spacing: float) -> pd.DataFrame:
+    """``copies`` × ``copies`` copies of a table of trajectories side by side, ``spacing`` px apart."""
+    parts = []
+    for index in range(copies * copies):
+        part = table.copy()
+        part["x"] += spacing * (index % copies)
+        part["y"] += spacing * (index // copies)
+        part["sphere"] += index * (table.sphere.max() + 1)
+        parts.append(part)
+    return pd.concat(parts, ignore_index=True).sort_values(["frame", "sphere"], kind="stable", ignore_index=True)
+
+
+def link_with_tracker(table: pd.DataFrame, search_range: float, memory: int) -> np.ndarray:
+    """Particle ids of :class:`pipeline.link.Tracker` for every row of a table sorted by frame."""
+    tracker = Tracker(search_range=search_range, memory=memory)
+    frame = table.frame.to_numpy()
+    xy = table[["x", "y"]].to_numpy()
+    bounds = np.flatnonzero(np.diff(frame)) + 1
+    return np.concatenate(
+        [tracker.link(int(frame[part[0]]), xy[part]) for part in np.split(np.arange(len(frame)), bounds)]
+    )
+
+
+def correct_fraction(table: pd.DataFrame, ids: np.ndarray) -> float:
+    """Fraction of frame-to-frame links (consecutive rows of one true sphere) that keep one particle id."""
+    order = np.lexsort((table.frame.to_numpy(), table.sphere.to_numpy()))
+    sphere, linked = table.sphere.to_numpy()[order], ids[order]
+    same = sphere[1:] == sphere[:-1]
+    return float(np.mean(linked[1:][same] == linked[:-1][same]))
+
+
+def bench_link(repeats: int, frames: int) -> str:
+    """Run the linking benchmarks and return the report as Markdown tables."""
+    try:
+        import trackpy
+    except ImportError:
+        raise InputError("trackpy", "is needed as the benchmark's anchor: pip install -e '.[bench]'") from None
+    trackpy.quiet()
+    table, diameter, search_range = cell_trajectories(frames)
+    spheres = table.groupby("frame").size().mean()
+    memory = 2
+    ours, theirs = [], []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        ids = link_with_tracker(table, search_range, memory)
+        ours.append((time.perf_counter() - started) / frames)
+        started = time.perf_counter()
+        linked = trackpy.link(table[["frame", "x", "y"]], search_range, memory=memory)
+        theirs.append((time.perf_counter() - started) / frames)
+    ours_s, theirs_s = statistics.median(ours), statistics.median(theirs)
+    their_ids = linked.sort_index().particle.to_numpy()
+    lines = [
+        f"## Linking the paper cell at φ = 0.80: {spheres:.0f} spheres per frame, {frames} frames, search range "
+        f"{search_range:.1f} px ({search_range / diameter:.2f} D), memory {memory}; median of {repeats}",
+        "",
+        "| linker | ms per frame | speed-up over trackpy | links correct |",
+        "|---|---|---|---|",
+        f"| trackpy.link (anchor) | {1e3 * theirs_s:.1f} | 1.00 | {correct_fraction(table, their_ids):.6f} |",
+        f"| grainpipe Tracker | {1e3 * ours_s:.2f} | {theirs_s / ours_s:.1f} | {correct_fraction(table, ids):.6f} |",
+        "",
+        "## A search range where trackpy's subnetworks overflow",
+        "",
+        "| search range | trackpy.link | grainpipe Tracker: ms per frame | links correct |",
+        "|---|---|---|---|",
+    ]
+    short = table[table.frame < min(frames, 10)]
+    for factor in (1.0, 2.0):
+        wide = factor * diameter
+        try:
+            trackpy.link(short[["frame", "x", "y"]], wide, memory=memory)
+            outcome = "links"
+        except trackpy.SubnetOversizeException:
+            outcome = "raises SubnetOversizeException"
+        started = time.perf_counter()
+        ids = link_with_tracker(short, wide, memory)
+        cost = (time.perf_counter() - started) / short.frame.nunique()
+        lines.append(
+            f"| {factor:.0f} D ({wide:.0f} px) | {outcome} | {1e3 * cost:.1f} | {correct_fraction(short, ids):.6f} |"
+        )
+    lines += [
+        "",
+        "## Cost per frame against the number of spheres (the cell, cut to a disk or tiled)",
+        "",
+        "| spheres per frame | ms per frame | µs per sphere | links correct |",
+        "|---|---|---|---|",
+    ]
+    first = table[table.frame == 0]
+    centre = first[["x", "y"]].mean().to_numpy()
+    spacing = float(first.x.max() - first.x.min()) + 2.0 * diameter
+    for target in (500, 1500, 5800, 23000, 52000):
+        if target < spheres:
+            radius = np.sqrt(target / spheres) * (first.x.max() - first.x.min()) / 2.0
+            keep = first.sphere[np.hypot(first.x - centre[0], first.y - centre[1]) < radius]
+            sized = table[table.sphere.isin(keep)]
+        else:
+            sized = tile(table, round(float(np.sqrt(target / spheres))), spacing)
+        count = sized.groupby("frame").size().mean()
+        costs = []
+        for _ in range(repeats):
+            started = time.perf_counter()
+            ids = link_with_tracker(sized, search_range, memory)
+            costs.append((time.perf_counter() - started) / frames)
+        cost = statistics.median(costs)
+        lines.append(
+            f"| {count:.0f} | {1e3 * cost:.2f} | {1e6 * cost / count:.2f} | {correct_fraction(sized, ids):.6f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def _add_bench_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", choices=["simulate", "render"], help="which stage to measure")
+    parser.add_argument("what", choices=["simulate", "render", "link"], help="which stage to measure")
     parser.add_argument("--repeats", type=int, default=5, help="interleaved repeats; medians are reported (default 5)")
     parser.add_argument("--steps", type=int, default=200, help="physics steps per timing (default 200)")
     parser.add_argument("--frames", type=int, default=84, help="frames simulated per run (default 84)")
@@ -276,6 +409,8 @@ def _run_bench(args: argparse.Namespace) -> int:
             raise InputError(f"--{name}", "must be at least 1")
     if args.what == "render":
         report = bench_render(args.repeats, args.frames, args.config, args.overrides)
+    elif args.what == "link":
+        report = bench_link(args.repeats, args.frames)
     else:
         report = bench_simulate(args.repeats, args.steps, args.frames, args.config, args.overrides)
     print(report, end="")

@@ -8,6 +8,11 @@ the frame (the others are partly outside it):
 * per axis: bias (mean error), RMS error, the median of |error| / CRLB (an efficient estimator gives 0.674), and the
   ratio of the RMS of ``ep`` to the RMS error (1 when ``ep`` is calibrated);
 * pixel locking: a χ² test that the fractional parts of the detected positions are uniform (10 bins).
+
+Tracks are matched to the truth the same way (their rows carry the detected positions), and each true sphere's
+sequence of matched frames is compared with the track ids it was given (:func:`link_figures`): correct and broken
+links, wrong links (a track that jumps from one sphere to another) and swaps among them, and gaps of up to
+``memory`` frames (a sphere not matched in between) re-joined into one track.
 """
 
 from __future__ import annotations
@@ -99,33 +104,87 @@ def figures(matches: Matches, diameter_px: float, shape: tuple[int, int]) -> dic
     return result
 
 
+def link_figures(
+    tracks: pd.DataFrame, truth: pd.DataFrame, diameter_px: float, shape: tuple[int, int], memory: int
+) -> dict[str, float]:
+    """Link figures of a ``tracks`` table (``frame, particle, x, y``) against ``truth`` (``frame, particle, x, y``).
+
+    Only matched rows whose sphere lies at least D/2 inside the frame count. A true link is a sphere matched in two
+    consecutive frames; it is correct if both rows carry the same track id, broken otherwise. A wrong link is a track
+    whose consecutive rows match different spheres; a swap is a pair of wrong links that exchange two spheres between
+    the same frames. A gap is a sphere matched in frames f and f + g with 2 ≤ g ≤ memory + 1 and not in between; it is
+    re-joined if both rows carry the same track id.
+    """
+    pairs = match(tracks, truth, diameter_px, shape)
+    inside = _inside(pairs.truth, diameter_px / 2.0, shape)
+    frame = pairs.truth.frame.to_numpy()[inside]
+    sphere = pairs.truth.particle.to_numpy()[inside]
+    track = pairs.detections.particle.to_numpy()[inside]
+
+    order = np.lexsort((frame, sphere))
+    f, s, k = frame[order], sphere[order], track[order]
+    same_sphere, step, same_track = s[1:] == s[:-1], np.diff(f), k[1:] == k[:-1]
+    true_links = same_sphere & (step == 1)
+    gaps = same_sphere & (step >= 2) & (step <= memory + 1)
+
+    order = np.lexsort((frame, track))
+    f, s, k = frame[order], sphere[order], track[order]
+    wrong = (k[1:] == k[:-1]) & (np.diff(f) == 1) & (s[1:] != s[:-1])
+    jumps = set(zip(f[:-1][wrong].tolist(), s[:-1][wrong].tolist(), s[1:][wrong].tolist(), strict=True))
+    swaps = sum((start, to, back) in jumps for start, back, to in jumps) // 2
+
+    links = int(true_links.sum())
+    correct = int((true_links & same_track).sum())
+    return {
+        "true_links": float(links),
+        "correct_links": correct / max(links, 1),
+        "broken_links": float(links - correct),
+        "wrong_links": float(wrong.sum()),
+        "swaps": float(swaps),
+        "gaps": float(gaps.sum()),
+        "gaps_rejoined": float((gaps & same_track).sum()) / max(int(gaps.sum()), 1),
+    }
+
+
 def _add_validate_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run", metavar="RUN.h5", help="run file with detections")
+    parser.add_argument("run", metavar="RUN.h5", help="run file with detections (and tracks)")
     parser.add_argument("--truth", metavar="TRUTH.h5", help="run file with the ground truth (default: RUN.h5 itself)")
 
 
 def _run_validate(args: argparse.Namespace) -> int:
     run = open_run(args.run)
-    if not run.has_table("detections"):
-        raise InputError(args.run, "has no detections to validate (run grainpipe detect first)")
+    if not run.has_table("detections") and not run.has_table("tracks"):
+        raise InputError(args.run, "has no detections or tracks to validate (run grainpipe detect first)")
     truth_file = open_run(args.truth or args.run)
     if not truth_file.has_table("truth"):
         raise InputError(truth_file.path, "has no ground truth (write one with grainpipe simulate)")
     diameter = float(truth_file.attrs["diameter_px"])
     width, height = (int(v) for v in truth_file.attrs["sensor_px"])
     truth = truth_file.table("truth")
-    detections = run.table("detections")
-    truth = truth[truth.frame.isin(detections.frame.unique())]
-    result = figures(match(detections, truth, diameter, (height, width)), diameter, (height, width))
-    print(f"validation of {args.run} against {truth_file.path} ({detections.frame.nunique()} frames)")
-    for key, value in result.items():
-        print(f"  {key}: {value:.6g}")
+    print(f"validation of {args.run} against {truth_file.path}")
+    if run.has_table("detections"):
+        detections = run.table("detections")
+        seen = truth[truth.frame.isin(detections.frame.unique())]
+        result = figures(match(detections, seen, diameter, (height, width)), diameter, (height, width))
+        print(f"  detections ({detections.frame.nunique()} frames):")
+        for key, value in result.items():
+            print(f"    {key}: {value:.6g}")
+    if run.has_table("tracks"):
+        tracks = run.table("tracks")
+        frames = np.arange(tracks.frame.min(), tracks.frame.max() + 1) if len(tracks) else []
+        result = link_figures(
+            tracks, truth[truth.frame.isin(frames)], diameter, (height, width), int(run.attrs.get("memory", 0))
+        )
+        print(f"  tracks ({tracks.particle.nunique()} tracks):")
+        for key, value in result.items():
+            print(f"    {key}: {value:.6g}")
     return 0
 
 
 VALIDATE = Command(
     "validate",
-    "compare detections with the ground truth: recall, precision, error against the Cramér–Rao bound, pixel locking",
+    "compare detections and tracks with the ground truth: recall, precision, error against the Cramér–Rao bound, "
+    "pixel locking, link errors",
     _add_validate_arguments,
     _run_validate,
     takes_config=False,

@@ -9,7 +9,7 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.errors import InputError
-from pipeline.store import open_run, write_stage
+from pipeline.store import StreamedTable, open_run, write_stage
 
 
 def table(rows: int, seed: int = 0) -> pd.DataFrame:
@@ -124,3 +124,46 @@ def test_export_errors_exit_2_with_one_line(tmp_path, capsys):
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 3 and all(line.startswith("grainpipe export: ") for line in lines)
     assert not (tmp_path / "t.csv").exists() and not (tmp_path / "t.xlsx").exists()
+
+
+@pytest.mark.parametrize("rows_per_chunk", [1, 5, 64, 1 << 16])
+def test_frames_stream_a_table_frame_by_frame_whatever_the_chunk(tmp_path, rows_per_chunk):
+    rng = np.random.default_rng(1)
+    frames = np.sort(rng.choice([0, 1, 2, 5, 6, 9], size=200))
+    detections = pd.DataFrame({"frame": frames, "x": rng.random(200), "y": rng.random(200)})
+    write_stage(tmp_path / "run.h5", "detections", {"detections": detections})
+    streamed = list(open_run(tmp_path / "run.h5").frames("detections", ["x", "y"], rows_per_chunk=rows_per_chunk))
+    expected = list(detections.groupby("frame"))
+    assert [frame for frame, _ in streamed] == [frame for frame, _ in expected]
+    for (_, columns), (_, part) in zip(streamed, expected, strict=True):
+        assert np.array_equal(columns["x"], part.x.to_numpy()) and np.array_equal(columns["y"], part.y.to_numpy())
+
+
+def test_frames_refuse_an_unsorted_table(tmp_path):
+    write_stage(tmp_path / "run.h5", "detections", {"detections": pd.DataFrame({"frame": [0, 2, 1], "x": 0.0})})
+    with pytest.raises(InputError, match="not sorted by frame"):
+        list(open_run(tmp_path / "run.h5").frames("detections", ["x"], rows_per_chunk=2))
+
+
+def test_a_streamed_table_with_a_derived_column_reads_back_whole(tmp_path):
+    chunks = [pd.DataFrame({"frame": np.arange(k, k + 3), "particle": np.arange(3)}) for k in range(0, 9, 3)]
+    total = np.bincount(np.concatenate([chunk.particle for chunk in chunks]))
+    streamed = StreamedTable(iter(chunks), derived={"length": lambda chunk: total[chunk.particle.to_numpy()]})
+    write_stage(tmp_path / "run.h5", "tracks", {"tracks": streamed})
+    back = open_run(tmp_path / "run.h5").table("tracks")
+    assert list(back.columns) == ["frame", "particle", "length"]
+    assert back.frame.tolist() == list(range(9)) and (back.length == 3).all()
+
+
+def test_a_failing_stream_leaves_the_run_file_as_it_was(tmp_path):
+    path = tmp_path / "run.h5"
+    write_stage(path, "detections", {"detections": table(10)})
+    before = path.read_bytes()
+
+    def chunks():
+        yield pd.DataFrame({"frame": [0], "particle": [0]})
+        raise InputError("movie", "frame 3: NaN")
+
+    with pytest.raises(InputError):
+        write_stage(path, "tracks", {"tracks": StreamedTable(chunks())})
+    assert path.read_bytes() == before and list(tmp_path.iterdir()) == [path]

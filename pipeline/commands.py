@@ -16,6 +16,7 @@ from pipeline.config import build, merge, parse_overrides, read_toml, to_mapping
 from pipeline.detect import COLUMNS, DetectConfig, Locator
 from pipeline.errors import InputError
 from pipeline.link import LinkConfig, Tracker
+from pipeline.metrics import MetricsConfig, Window, measure
 from pipeline.progress import progress
 from pipeline.readers import MovieBroken, Selection, open_movie, parse_frames
 from pipeline.store import CONFIG_ATTR_PREFIX, StreamedTable, file_fingerprint, open_run, publish, write_stage
@@ -23,6 +24,7 @@ from pipeline.store import CONFIG_ATTR_PREFIX, StreamedTable, file_fingerprint, 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 DETECT_DEFAULTS = CONFIGS / "detect.toml"
 LINK_DEFAULTS = CONFIGS / "link.toml"
+METRICS_DEFAULTS = CONFIGS / "metrics.toml"
 TABLE_SUFFIXES = (".csv", ".parquet")
 ROWS_PER_CHUNK = 1 << 16
 
@@ -99,6 +101,7 @@ def _run_detect(args: argparse.Namespace) -> int:
         locator = Locator(config)
         tables: list[pd.DataFrame] = []
         broken: MovieBroken | None = None
+        frame = None
         try:
             for index, frame in progress(movie, total=len(movie), desc="detect", quiet=args.quiet):
                 table = locator.locate(frame)
@@ -106,12 +109,16 @@ def _run_detect(args: argparse.Namespace) -> int:
                 tables.append(table)
         except MovieBroken as error:
             broken = error
+    if tables and frame is not None:
+        height, width = frame.shape[:2]
+        movie.attrs.setdefault("frame_px", [int(width), int(height)])
     empty = pd.DataFrame({"frame": np.zeros(0, np.int64), **{name: np.zeros(0) for name in COLUMNS}})
     detections = pd.concat(tables, ignore_index=True) if tables else empty
     source = file_fingerprint(args.movie) if Path(args.movie).is_file() else {"input_path": str(args.movie)}
     attrs = {**source, "diameter_px": config.diameter_px, "detected_frames": len(tables)}
-    if "fps" in movie.attrs:
-        attrs["fps"] = movie.attrs["fps"]
+    for key in ("fps", "frame_px"):
+        if key in movie.attrs:
+            attrs[key] = movie.attrs[key]
     write_stage(target, "detections", {"detections": detections}, attrs=attrs, config_toml=to_toml(to_mapping(config)))
     if broken is not None:
         raise InputError(
@@ -142,16 +149,20 @@ def _add_link_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fps", type=float, help="frame rate (default: the run file's)")
 
 
-def _table_frames(path: Path) -> tuple[dict, object]:
-    """Frames of a user's CSV/Parquet table of detections: (attributes, iterator of (frame, {x, y}))."""
+def _read_table(path: Path) -> pd.DataFrame:
+    """A user's CSV or Parquet table."""
     try:
-        table = pd.read_csv(path) if path.suffix.lower() == ".csv" else pd.read_parquet(path)
+        return pd.read_csv(path) if path.suffix.lower() == ".csv" else pd.read_parquet(path)
     except FileNotFoundError:
         raise InputError(path, "no such file") from None
     except Exception as error:  # pandas and pyarrow raise many kinds for unreadable files
-        raise InputError(
-            path, f"is not a readable table ({type(error).__name__}: {str(error).splitlines()[0]})"
-        ) from None
+        reason = str(error).splitlines()[0] if str(error) else type(error).__name__
+        raise InputError(path, f"is not a readable table ({reason})") from None
+
+
+def _table_frames(path: Path) -> tuple[dict, object]:
+    """Frames of a user's CSV/Parquet table of detections: (attributes, iterator of (frame, {x, y}))."""
+    table = _read_table(path)
     missing = [column for column in ("frame", "x", "y") if column not in table]
     if missing:
         raise InputError(path, f"has no column {', '.join(missing)} (a table of detections needs frame, x, y)")
@@ -257,9 +268,89 @@ def _run_link(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_metrics_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "input",
+        metavar="RUN.h5|TABLE",
+        help="run file, or a .csv/.parquet table with columns frame, particle, x, y (px)",
+    )
+    parser.add_argument("--source", choices=["tracks", "truth"], default="tracks", help="table of a run file to use")
+    parser.add_argument("-o", "--output", metavar="OUT.h5", help="run file to write (default: the input run file)")
+    parser.add_argument("--diameter-px", type=float, metavar="D", help="sphere diameter in px (default: the run's)")
+    parser.add_argument(
+        "--window-px", type=float, nargs=2, metavar=("W", "H"), help="frame size in px (default: the run's)"
+    )
+    parser.add_argument("--phi", type=float, help="filling fraction of the movie, kept beside its measures")
+
+
+def _run_metrics(args: argparse.Namespace) -> int:
+    source = Path(args.input)
+    known: dict = {}
+    if source.suffix.lower() in TABLE_SUFFIXES:
+        if args.output is None:
+            raise InputError(source, "is a table; give the run file to write with -o OUT.h5")
+        table = _read_table(source)
+        label = "table"
+    else:
+        run = open_run(source)
+        if not run.has_table(args.source):
+            hint = "run grainpipe link first, or use --source truth" if args.source == "tracks" else "no ground truth"
+            raise InputError(source, f"has no {args.source} to measure ({hint})")
+        table = run.table(args.source)
+        known = run.attrs
+        label = args.source
+    missing = [column for column in ("frame", "particle", "x", "y") if column not in table]
+    if missing:
+        need = " (the Lindemann ratio follows each particle)" if missing == ["particle"] else ""
+        raise InputError(source, f"has no column {', '.join(missing)}{need}")
+    target = output_path(args.output or args.input)
+    data = merge(read_toml(METRICS_DEFAULTS), read_toml(args.config) if args.config else {})
+    config = build(MetricsConfig, merge(data, parse_overrides(args.overrides)), source=args.config or METRICS_DEFAULTS)
+    diameter = args.diameter_px or known.get("diameter_px")
+    size = args.window_px or known.get("frame_px") or known.get("sensor_px")
+    if not diameter:
+        raise InputError(source, "needs the sphere diameter: give --diameter-px D")
+    if size is None:
+        raise InputError(source, "needs the frame size: give --window-px W H")
+    phi = args.phi if args.phi is not None else known.get("phi")
+    try:
+        result = measure(table, float(diameter), Window.of_frame(*size), config, phi=phi)
+    except ValueError as error:
+        raise InputError(source, str(error)) from None
+    tables = {
+        "frame_metrics": result.frame_metrics,
+        "movie_metrics": result.movie_metrics,
+        "gofr": result.gofr,
+        "zeta_hist": result.zeta_hist,
+        "cells": result.cells,
+    }
+    attrs = {"metrics_source": label, "diameter_px": float(diameter), "frame_px": [float(v) for v in size]}
+    if phi is not None:
+        attrs["phi"] = float(phi)
+    write_stage(target, "metrics", tables, attrs=attrs, config_toml=to_toml(to_mapping(config)))
+    if not args.quiet:
+        if result.masked:
+            reasons = ", ".join(f"{reason}: {count}" for reason, count in result.masked.items())
+            print(f"note: frames without Voronoi cells are masked ({reasons})", file=sys.stderr)
+        movie = result.movie_metrics.iloc[0]
+        print(
+            f"measured {len(result.frame_metrics)} frames of {label}: ψ6 = {movie.psi6:.3f} ± {movie.psi6_err:.3f}, "
+            f"γ_m = {movie.gamma_m:.3f} ± {movie.gamma_m_err:.3f}, g(D) = {movie.g_contact:.2f} ± "
+            f"{movie.g_contact_err:.2f}, A/B/C = {movie.frac_a:.3f}/{movie.frac_b:.3f}/{movie.frac_c:.3f}; "
+            f"wrote {target}"
+        )
+    return 0
+
+
 COMMANDS = (
     Command("detect", "find and fit every sphere in every frame of a movie", _add_detect_arguments, _run_detect),
     Command("link", "link detections into trajectories (tracks table)", _add_link_arguments, _run_link),
+    Command(
+        "metrics",
+        "the paper's structure measures per frame and per movie: ψ6, Voronoi ζ classes, g(r), g(D), Lindemann",
+        _add_metrics_arguments,
+        _run_metrics,
+    ),
     Command("info", "show what a run file holds: attributes, stages, tables", _add_info_arguments, _run_info, False),
     Command("export", "write one table of a run file to CSV or Parquet", _add_export_arguments, _run_export, False),
 )

@@ -10,6 +10,12 @@ positions plus 0.03 px of noise, 840 Hz): milliseconds per frame against ``track
 same search range and memory (trackpy comes with the ``bench`` extra), the fraction of links that are correct, a search
 range at which trackpy gives up on its subnetworks, and the cost per frame from 500 to 50 000 spheres (the cell tiled).
 
+``grainpipe bench metrics`` times every per-frame measure together (:func:`pipeline.metrics.measure`: Voronoi cells,
+ζ and classes, ψ6, g(r) with its edge correction, g(D), the Lindemann ratios) on the paper window at φ = 0.72 and on
+the whole paper cell at φ = 0.80, against freud (the ``bench`` extra) computing Voronoi cells, ψ6 and g(r) on the same
+frames in a box padded to keep its periodic images apart — freud has no open window and no shape factor, so the anchor
+does less work than grainpipe does. It also reports how far freud's local ψ6 is from grainpipe's on the cells kept.
+
 ``grainpipe bench simulate`` measures
 
 * the cost of one simulated step of :class:`synthetic.simulate.DrivenLayer` (the bath's kicks through pymunk's batch
@@ -37,8 +43,10 @@ import numpy as np
 import pandas as pd
 
 from pipeline.cli import Command
+from pipeline.config import build, read_toml
 from pipeline.errors import InputError
 from pipeline.link import Tracker
+from pipeline.metrics import MetricsConfig, Window, measure, voronoi_cells
 from pipeline.particle_model import build_templates, draw_sphere
 from synthetic.movie import MovieWriter
 from synthetic.render import Camera, look_for, render_movie
@@ -395,8 +403,92 @@ def bench_link(repeats: int, frames: int) -> str:
     return "\n".join(lines) + "\n"
 
 
+def freud_frame_cost(frames: list[np.ndarray], window: np.ndarray, r_max: float, bins: int) -> float:
+    """Mean seconds per frame of freud's Voronoi, Hexatic (k = 6, Voronoi neighbours) and RDF."""
+    import freud
+
+    box = freud.box.Box.square(float(max(window[2] - window[0], window[3] - window[1])) + 2.0 * r_max + 2.0)
+    centre = np.array([(window[0] + window[2]) / 2, (window[1] + window[3]) / 2])
+    voronoi, hexatic = freud.locality.Voronoi(), freud.order.Hexatic(k=6)
+    started = time.perf_counter()
+    for points in frames:
+        system = (box, np.column_stack([points - centre, np.zeros(len(points))]))
+        voronoi.compute(system)
+        hexatic.compute(system=system, neighbors=voronoi.nlist)
+        freud.density.RDF(bins=bins, r_max=r_max).compute(system=system)
+    return (time.perf_counter() - started) / len(frames)
+
+
+def freud_psi6_difference(points: np.ndarray, window: np.ndarray, r_max: float) -> float:
+    """Largest |ψ6_freud − ψ6_grainpipe| over the cells grainpipe keeps in one frame (D units)."""
+    import freud
+
+    box = freud.box.Box.square(float(max(window[2] - window[0], window[3] - window[1])) + 2.0 * r_max + 2.0)
+    centre = np.array([(window[0] + window[2]) / 2, (window[1] + window[3]) / 2])
+    system = (box, np.column_stack([points - centre, np.zeros(len(points))]))
+    voronoi = freud.locality.Voronoi()
+    voronoi.compute(system)
+    hexatic = freud.order.Hexatic(k=6)
+    hexatic.compute(system=system, neighbors=voronoi.nlist)
+    cells = voronoi_cells(points, window)
+    return float(np.max(np.abs(hexatic.particle_order[cells.kept] - cells.psi6[cells.kept])))
+
+
+def bench_metrics(repeats: int, frames: int) -> str:
+    """Run the structure-measure benchmarks and return the report as Markdown tables."""
+    try:
+        import freud  # noqa: F401
+    except ImportError:
+        raise InputError("freud", "is needed as the benchmark's anchor: pip install -e '.[bench]'") from None
+    config = build(MetricsConfig, read_toml(SCENES.parent / "metrics.toml"), source="metrics.toml")
+    cases = []
+    scene, truth = window_truth(0.72, frames, None, ())
+    width, height = scene.camera.sensor_px
+    cases.append(("paper window, φ = 0.72", truth[["frame", "particle", "x", "y"]], scene.diameter_px, width, height))
+    cell, diameter, _ = cell_trajectories(frames)
+    cell = cell.rename(columns={"sphere": "particle"})
+    low = cell[["x", "y"]].min().to_numpy() - diameter
+    side = float((cell[["x", "y"]].max().to_numpy() - low).max() + diameter)
+    cell = cell.assign(x=cell.x - low[0], y=cell.y - low[1])
+    cases.append(("whole paper cell, φ = 0.80", cell, diameter, side, side))
+    lines = [
+        f"## All per-frame measures together against freud (median of {repeats}, {frames} frames)",
+        "",
+        "| frames of | spheres analysed per frame | grainpipe ms per frame | freud ms per frame "
+        r"(Voronoi + ψ6 + g(r)) | speed-up | max \|Δψ6\| against freud |",
+        "|---|---|---|---|---|---|",
+    ]
+    for label, table, diameter_px, width, height in cases:
+        window_px = Window.of_frame(width, height)
+        margin = config.edge_margin_diameters
+        window = np.array([0.0, 0.0, width / diameter_px - 2 * margin, height / diameter_px - 2 * margin])
+        analysed = [
+            points
+            for points in (
+                (part[["x", "y"]].to_numpy() + 0.5) / diameter_px - margin for _, part in table.groupby("frame")
+            )
+        ]
+        analysed = [p[(p >= 0).all(axis=1) & (p[:, 0] <= window[2]) & (p[:, 1] <= window[3])] for p in analysed]
+        r_max = min(config.gofr_max_diameters, 0.99 * min(window[2], window[3]))
+        bins = round(r_max / config.gofr_bin_diameters)
+        ours, theirs = [], []
+        for _ in range(repeats):
+            started = time.perf_counter()
+            measure(table, diameter_px, window_px, config)
+            ours.append((time.perf_counter() - started) / len(analysed))
+            theirs.append(freud_frame_cost(analysed, window, r_max, bins))
+        ours_s, theirs_s = statistics.median(ours), statistics.median(theirs)
+        spheres = np.mean([len(points) for points in analysed])
+        difference = freud_psi6_difference(analysed[0], window, r_max)
+        lines.append(
+            f"| {label} | {spheres:.0f} | {1e3 * ours_s:.2f} | {1e3 * theirs_s:.2f} | {theirs_s / ours_s:.1f} | "
+            f"{difference:.1e} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def _add_bench_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", choices=["simulate", "render", "link"], help="which stage to measure")
+    parser.add_argument("what", choices=["simulate", "render", "link", "metrics"], help="which stage to measure")
     parser.add_argument("--repeats", type=int, default=5, help="interleaved repeats; medians are reported (default 5)")
     parser.add_argument("--steps", type=int, default=200, help="physics steps per timing (default 200)")
     parser.add_argument("--frames", type=int, default=84, help="frames simulated per run (default 84)")
@@ -411,6 +503,8 @@ def _run_bench(args: argparse.Namespace) -> int:
         report = bench_render(args.repeats, args.frames, args.config, args.overrides)
     elif args.what == "link":
         report = bench_link(args.repeats, args.frames)
+    elif args.what == "metrics":
+        report = bench_metrics(args.repeats, args.frames)
     else:
         report = bench_simulate(args.repeats, args.steps, args.frames, args.config, args.overrides)
     print(report, end="")

@@ -13,6 +13,10 @@ Tracks are matched to the truth the same way (their rows carry the detected posi
 sequence of matched frames is compared with the track ids it was given (:func:`link_figures`): correct and broken
 links, wrong links (a track that jumps from one sphere to another) and swaps among them, and gaps of up to
 ``memory`` frames (a sphere not matched in between) re-joined into one track.
+
+The structure measures (:func:`pipeline.metrics.measure`) are computed from the truth and from the tracks of the same
+frames, with the run's recorded metrics configuration (or the defaults), and their differences reported
+(:func:`metric_differences`).
 """
 
 from __future__ import annotations
@@ -26,7 +30,10 @@ from scipy.spatial import cKDTree
 from scipy.stats import chisquare
 
 from pipeline.cli import Command
+from pipeline.commands import METRICS_DEFAULTS
+from pipeline.config import build, parse_toml, read_toml
 from pipeline.errors import InputError
+from pipeline.metrics import MetricsConfig, MovieResult, Window, measure
 from pipeline.store import open_run
 
 
@@ -146,6 +153,28 @@ def link_figures(
     }
 
 
+def metric_differences(truth: MovieResult, tracks: MovieResult, from_r: float = 1.1) -> dict[str, float]:
+    """Tracks' measures minus the truth's: ψ6, class fractions, g(D); relative for the Lindemann ratios; the largest
+    |Δg(r)| for r ≥ ``from_r`` D."""
+    true, found = truth.movie_metrics.iloc[0], tracks.movie_metrics.iloc[0]
+    result = {name: float(found[name] - true[name]) for name in ("psi6", "frac_a", "frac_b", "frac_c", "g_contact")}
+    result = {f"delta_{name}": value for name, value in result.items()}
+    for name in ("gamma_m", "gamma_cage"):
+        result[f"relative_delta_{name}"] = float((found[name] - true[name]) / true[name])
+    beyond = truth.gofr.r.to_numpy() >= from_r
+    result[f"max_abs_delta_gofr_from_{from_r:g}D"] = float(
+        np.nanmax(np.abs(tracks.gofr.g.to_numpy() - truth.gofr.g.to_numpy())[beyond])
+    )
+    return result
+
+
+def _metrics_config(run) -> MetricsConfig:
+    recorded = run.config("metrics")
+    if recorded is not None:
+        return build(MetricsConfig, parse_toml(recorded, run.path), source=run.path)
+    return build(MetricsConfig, read_toml(METRICS_DEFAULTS), source=METRICS_DEFAULTS)
+
+
 def _add_validate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run", metavar="RUN.h5", help="run file with detections (and tracks)")
     parser.add_argument("--truth", metavar="TRUTH.h5", help="run file with the ground truth (default: RUN.h5 itself)")
@@ -178,13 +207,27 @@ def _run_validate(args: argparse.Namespace) -> int:
         print(f"  tracks ({tracks.particle.nunique()} tracks):")
         for key, value in result.items():
             print(f"    {key}: {value:.6g}")
+        if len(tracks):
+            config = _metrics_config(run)
+            window = Window.of_frame(width, height)
+            phi = truth_file.attrs.get("phi")
+            seen = truth[truth.frame.isin(frames)]
+            try:
+                differences = metric_differences(
+                    measure(seen, diameter, window, config, phi), measure(tracks, diameter, window, config, phi)
+                )
+            except ValueError as error:
+                raise InputError(args.run, str(error)) from None
+            print("  structure measures, tracks minus truth:")
+            for key, value in differences.items():
+                print(f"    {key}: {value:.6g}")
     return 0
 
 
 VALIDATE = Command(
     "validate",
     "compare detections and tracks with the ground truth: recall, precision, error against the Cramér–Rao bound, "
-    "pixel locking, link errors",
+    "pixel locking, link errors, structure measures",
     _add_validate_arguments,
     _run_validate,
     takes_config=False,

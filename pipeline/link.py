@@ -215,7 +215,8 @@ def assign(
     if tracks == 0 or detections == 0:
         return track_of
     elapsed = np.ones(tracks, dtype=np.int64) if elapsed is None else np.asarray(elapsed)
-    tree = cKDTree(detected)
+    # sliding-midpoint splits without shrinking nodes build faster than median splits, and query as fast here
+    tree = cKDTree(detected, balanced_tree=False, compact_nodes=False)
     nearest = min(CANDIDATES_PER_TRACK, detections)
     rows, cols, costs = [], [], []
     for gap in np.unique(elapsed):

@@ -450,6 +450,11 @@ def bench_metrics(repeats: int, frames: int) -> str:
     low = cell[["x", "y"]].min().to_numpy() - diameter
     side = float((cell[["x", "y"]].max().to_numpy() - low).max() + diameter)
     cell = cell.assign(x=cell.x - low[0], y=cell.y - low[1])
+    centre = cell[["x", "y"]].mean().to_numpy()
+    half = 0.5 * np.sqrt(200 * np.pi / (4 * 0.80)) * diameter + config.edge_margin_diameters * diameter
+    square = cell[(np.abs(cell.x - centre[0]) < half) & (np.abs(cell.y - centre[1]) < half)]
+    square = square.assign(x=square.x - centre[0] + half - 0.5, y=square.y - centre[1] + half - 0.5)
+    cases.append(("a square of the cell, φ = 0.80", square, diameter, 2 * half, 2 * half))
     cases.append(("whole paper cell, φ = 0.80", cell, diameter, side, side))
     lines = [
         f"## All per-frame measures together against freud (median of {repeats}, {frames} frames)",

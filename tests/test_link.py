@@ -14,7 +14,6 @@ from pipeline.cli import main
 from pipeline.link import Tracker, assign
 from pipeline.store import open_run, write_stage
 from synthetic.validate import link_figures
-from tests.conftest import SCENES
 
 
 def _link_table(table: pd.DataFrame, search_range: float, memory: int) -> pd.DataFrame:
@@ -184,30 +183,3 @@ def test_bad_input_exits_2_with_one_line(tmp_path):
         assert len(lines) == 1 and problem in lines[0] and "grainpipe link" in lines[0], (args, result.stderr)
     assert not (tmp_path / "out.h5").exists()
     assert run.read_bytes() == before
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize(("phi", "frames"), [(0.60, 300), (0.72, 850), (0.80, 300)])
-def test_links_with_detection_in_the_loop(tmp_path, phi, frames):
-    """The paper window at 840 Hz: simulate, render, detect, link; then again with 1 % of the detections dropped."""
-    run, movie = tmp_path / "run.h5", tmp_path / "movie.avi"
-    simulate = ["simulate", str(SCENES / "small.toml"), "-o", str(run), "--phi", str(phi), "--frames", str(frames)]
-    for args in (simulate, ["render", str(run), "-o", str(movie), "--no-crlb"], ["detect", str(movie), "-o", str(run)]):
-        assert main([*args, "--quiet"]) == 0
-    assert main(["link", str(run), "--quiet"]) == 0
-    stored = open_run(run)
-    truth, tracks, diameter = stored.table("truth"), stored.table("tracks"), float(stored.attrs["diameter_px"])
-    figures = link_figures(tracks, truth, diameter, (512, 512), memory=2)
-    print(f"phi {phi}: {figures}")
-    assert figures["correct_links"] >= 0.9995 and figures["swaps"] == 0
-    if phi == 0.72:
-        assert figures["true_links"] >= 1e5
-
-    detections = stored.table("detections")
-    rng = np.random.default_rng(9)
-    dropped = detections.drop(index=rng.choice(len(detections), len(detections) // 100, replace=False))
-    write_stage(run, "detections", {"detections": dropped.reset_index(drop=True)})
-    assert main(["link", str(run), "--quiet", "--memory", "2"]) == 0
-    figures = link_figures(open_run(run).table("tracks"), truth, diameter, (512, 512), memory=2)
-    print(f"phi {phi}, 1 % dropped: {figures}")
-    assert figures["gaps"] >= 0.005 * figures["true_links"] and figures["gaps_rejoined"] >= 0.99

@@ -74,6 +74,10 @@ def parse_frames(text: str | None) -> tuple[int, int | None]:
     return start, stop
 
 
+PIXEL_TYPES = (np.dtype(np.uint8), np.dtype(np.uint16), np.dtype(np.float32), np.dtype(np.float64))
+"""Pixel types a movie may hold: 8- and 16-bit cameras, and the floating-point stacks of synthetic renders."""
+
+
 class MovieReader(ABC):
     """A movie opened for reading. Iterate it for ``(index, frame)``; ``len()`` is the number of frames selected.
 
@@ -303,5 +307,11 @@ def open_movie(path: str | os.PathLike[str], selection: Selection | None = None)
             known = ", ".join((*VIDEO_SUFFIXES, *TIFF_SUFFIXES, *HDF5_SUFFIXES))
             raise InputError(path, f"is not a movie format grainpipe reads ({known}, or a folder of images)")
     if reader.frame_count == 0:
+        reader.close()
         raise InputError(path, "holds no frames")
+    if reader.dtype not in PIXEL_TYPES:
+        reader.close()
+        raise InputError(
+            path, f"holds {reader.dtype} pixels; frames must be 8- or 16-bit unsigned integers or floating point"
+        )
     return reader.select(selection or Selection())

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 
+import h5py
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -117,12 +118,18 @@ def test_detect_keeps_the_frames_before_a_truncation(movie, tmp_path, capsys):
         (b"", [], "is empty (0 bytes)"),
         (b"not a movie" * 100, [], "is not a video"),
         (None, ["--frames", "4:99"], "has 6 frames"),
+        ("int32-stack", [], "holds int32 pixels"),
+        ("no-frames", [], "holds no frames"),
     ],
 )
 def test_detect_bad_input_exits_2_and_leaves_the_output(movie, tmp_path, capsys, content, extra, problem):
     _, avi = movie
     source = avi
-    if content is not None:
+    if content in ("int32-stack", "no-frames"):
+        source = tmp_path / "bad.h5"
+        with h5py.File(source, "w") as handle:
+            handle["frames"] = np.zeros((3, 16, 16) if content == "int32-stack" else (0, 16, 16), dtype=np.int32)
+    elif content is not None:
         source = tmp_path / "bad.avi"
         source.write_bytes(content)
     out = tmp_path / "run.h5"
@@ -131,3 +138,49 @@ def test_detect_bad_input_exits_2_and_leaves_the_output(movie, tmp_path, capsys,
     message = capsys.readouterr().err.strip().splitlines()
     assert len(message) == 1 and problem in message[0]
     assert out.read_bytes() == b""
+
+
+def _render(spheres: FrameInput, *overrides: str) -> np.ndarray:
+    camera = Camera(small_scene("effects.shot_noise=false", "effects.read_noise=false", *overrides))
+    return camera.digitize(camera.expected(spheres), 0)
+
+
+def _pairs(xs, ys) -> FrameInput:
+    return FrameInput(np.asarray(xs, float), np.asarray(ys, float), np.zeros(len(xs)), np.zeros(len(xs)))
+
+
+def _nearest(table, x, y):
+    distance = np.hypot(table.x - x, table.y - y)
+    return table.iloc[int(np.argmin(distance))], float(distance.min())
+
+
+@pytest.mark.parametrize(
+    ("overrides", "label"),
+    [
+        ((), "8-bit"),
+        (("camera.bit_depth=12", "camera.gain_dn_per_e=1.5"), "16-bit (12 bits used)"),
+        (("optics.particle_e=6000",), "saturated"),
+    ],
+)
+def test_one_sphere_is_found_where_it_is_in_8_bit_16_bit_and_saturated_frames(rendered, overrides, label):
+    scene, _ = rendered
+    image = _render(_pairs([200.3], [150.7]), *overrides)
+    if label.startswith("16"):
+        assert image.dtype == np.uint16 and image.max() > 255
+    if label == "saturated":
+        assert (image == 255).sum() > 500  # the whole disk is clipped
+    table = Locator(config(diameter_px=scene.diameter_px)).locate(image)
+    assert len(table) == 1 and np.isfinite(table.to_numpy()).all(), label
+    assert abs(table.x[0] - 200.3) < 0.02 and abs(table.y[0] - 150.7) < 0.02, (label, table)
+
+
+@pytest.mark.parametrize("separation_d", [1.0, 0.8])
+def test_two_spheres_at_d_and_overlapping_at_0_8_d_are_both_found(rendered, separation_d):
+    scene, _ = rendered
+    d = scene.diameter_px
+    xs, ys = [250.2, 250.2 + separation_d * d], [260.4, 260.4]
+    table = Locator(config(diameter_px=d)).locate(_render(_pairs(xs, ys)))
+    assert len(table) == 2 and np.isfinite(table.to_numpy()).all()
+    for x, y in zip(xs, ys, strict=True):
+        _, distance = _nearest(table, x, y)
+        assert distance < 0.05 * d, (separation_d, table)

@@ -135,3 +135,12 @@ def test_missing_file_empty_folder_and_stack_without_frames(tmp_path):
         handle["table"] = np.zeros(5)
     with pytest.raises(InputError, match="has no frame stack"):
         open_movie(path)
+
+
+@pytest.mark.parametrize("dtype", [np.int32, np.uint32, np.bool_, np.complex64])
+def test_pixels_of_a_type_no_camera_writes_are_refused(tmp_path, dtype):
+    path = tmp_path / "stack.h5"
+    with h5py.File(path, "w") as handle:
+        handle["frames"] = np.zeros((2, 8, 8), dtype=dtype)
+    with pytest.raises(InputError, match=f"holds {np.dtype(dtype)} pixels"):
+        open_movie(path)

@@ -6,7 +6,9 @@ the frame (the others are partly outside it):
 
 * recall (true spheres matched) and precision (detections that match a true sphere);
 * per axis: bias (mean error), RMS error, the median of |error| / CRLB (an efficient estimator gives 0.674), and the
-  ratio of the RMS of ``ep`` to the RMS error (1 when ``ep`` is calibrated);
+  calibration of ``ep``: the robust standard deviation (1.4826 × median absolute deviation) of error / ``ep`` over
+  the spheres (1 when each sphere's ``ep`` is its standard error), with the fraction of spheres whose error exceeds
+  5 ``ep`` (6 × 10⁻⁷ for normal errors), the tail that a robust width does not show;
 * pixel locking: a χ² test that the fractional parts of the detected positions are uniform (10 bins).
 
 Tracks are matched to the truth the same way (their rows carry the detected positions), and each true sphere's
@@ -101,10 +103,11 @@ def figures(matches: Matches, diameter_px: float, shape: tuple[int, int]) -> dic
         bound = f"crlb_{axis}"
         if bound in truth and len(error):
             result[f"median_error_over_crlb_{axis}"] = float(np.median(np.abs(error) / truth[bound].to_numpy()[inside]))
-        if "ep" in found and len(error) and result[f"rms_{axis}"] > 0:
-            result[f"ep_over_error_{axis}"] = float(
-                np.sqrt(np.mean(found.ep.to_numpy()[inside] ** 2)) / result[f"rms_{axis}"]
-            )
+        if "ep" in found and len(error):
+            scaled = error / found.ep.to_numpy()[inside]
+            # 1.4826 × the median absolute deviation is the standard deviation of a normal distribution
+            result[f"error_over_ep_{axis}"] = float(1.4826 * np.median(np.abs(scaled - np.median(scaled))))
+            result[f"error_beyond_5ep_{axis}"] = float(np.mean(np.abs(scaled) > 5.0))
         fraction = np.mod(found[axis].to_numpy()[inside], 1.0)
         counts = np.histogram(fraction, bins=10, range=(0.0, 1.0))[0]
         result[f"locking_p_{axis}"] = float(chisquare(counts).pvalue) if counts.sum() >= 50 else np.nan

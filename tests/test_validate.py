@@ -47,7 +47,18 @@ def test_known_offsets_give_exact_figures():
     assert result["median_error_over_crlb_x"] == pytest.approx(3.0) and result[
         "median_error_over_crlb_y"
     ] == pytest.approx(0.5)
-    assert result["ep_over_error_x"] == pytest.approx(1.0)
+    assert result["error_over_ep_x"] == pytest.approx(0.0) and result["error_beyond_5ep_x"] == 0.0  # errors all equal
+
+
+def test_ep_calibration_is_the_width_of_error_over_ep():
+    truth = truth_table(frames=40)
+    rng = np.random.default_rng(4)
+    detections = truth[["frame", "x", "y"]].copy()
+    detections["ep"] = rng.uniform(0.01, 0.05, len(truth))
+    detections["x"] += 2.0 * detections.ep * rng.normal(size=len(truth))  # errors twice as large as ep says
+    result = figures(match(detections, truth, D, SHAPE), D, SHAPE)
+    assert result["error_over_ep_x"] == pytest.approx(2.0, rel=0.1)
+    assert 0.005 < result["error_beyond_5ep_x"] < 0.03  # P(|z| > 2.5) = 1.2 %
 
 
 def test_missing_and_spurious_detections_and_double_claims():

@@ -6,6 +6,8 @@ Formats, by extension (a folder is an image sequence):
 * ``.tif .tiff``: multi-page TIFF through tifffile, 8- or 16-bit, one page per frame.
 * ``.h5 .hdf5``: an HDF5 frame stack, the dataset ``frames`` (frames × height × width) or the file's only 3-D
   dataset.
+* ``.cine``: Phantom cine files (Vision Research), uncompressed 8- and 16-bit grey, 12-bit packed, or 24-bit colour;
+  frame rate and per-frame timestamps from the file (:class:`CineReader`).
 * a folder of numbered ``.png .tif .tiff .bmp`` images, in natural order (``img2.png`` before ``img10.png``).
 
 :func:`open_movie` checks that the file can be read and knows its frame count before any frame is used; iterating a
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import os
 import re
+import struct
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -33,6 +36,7 @@ from pipeline.errors import InputError
 VIDEO_SUFFIXES = (".avi", ".mp4", ".mov", ".mkv")
 TIFF_SUFFIXES = (".tif", ".tiff")
 HDF5_SUFFIXES = (".h5", ".hdf5")
+CINE_SUFFIXES = (".cine",)
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp")
 
 
@@ -253,6 +257,139 @@ class _Hdf5Reader(MovieReader):
             yield index, frame
 
 
+class CineReader(MovieReader):
+    """A Phantom cine file, read one frame at a time.
+
+    The layout follows Vision Research's *Cine File Format* (little-endian, packed structures): a 44-byte
+    CINEFILEHEADER (``"CI"``, compression, image count, and the offsets of the next three parts), a BITMAPINFOHEADER
+    (width, height, bits per pixel), the camera SETUP (its own length at byte 142, the frame rate at 768), tagged
+    blocks after the SETUP (1002: a TIME64 per image, 32.32 fixed-point seconds since 1970), and an array of 64-bit
+    image offsets. Each image is an annotation (its size first, the image's byte count last) followed by the pixels:
+    rows bottom-up for 8- and 16-bit data (as in a BMP), top-down for 12-bit packed data (two pixels in three bytes,
+    high bits first).
+
+    Attributes
+    ----------
+    timestamps_s
+        Each frame's time in seconds from the first frame (from the file's TIME64 block), or None without it.
+    """
+
+    HEADER = struct.Struct("<2sHHHiIiIIIIQ")
+    BITMAP = struct.Struct("<IiiHHIIiiII")
+    SETUP_LENGTH_AT, SETUP_FRAME_RATE_AT, SETUP_MIN = 142, 768, 772
+    TIME_ONLY_BLOCK = 1002
+
+    def __init__(self, path: Path) -> None:
+        self._file = open(path, "rb")  # kept open between frames; close() closes it
+        try:
+            self._open(path)
+        except BaseException:
+            self._file.close()
+            raise
+        self._resources.append(self._file)
+
+    def _read_at(self, offset: int, size: int, what: str) -> bytes:
+        self._file.seek(offset)
+        data = self._file.read(size)
+        if len(data) != size:
+            raise InputError(self._path, f"is not a readable cine file: the {what} lies beyond the end of the file")
+        return data
+
+    def _open(self, path: Path) -> None:
+        self._path = path
+        head = self._file.read(self.HEADER.size)
+        if len(head) < self.HEADER.size or head[:2] != b"CI":
+            raise InputError(path, "is not a Phantom cine file (no 'CI' signature)")
+        (_, _, compression, _, _, _, _, count, off_bitmap, off_setup, off_offsets, _) = self.HEADER.unpack(head)
+        (_, width, height, _, bits, _, _, _, _, _, _) = self.BITMAP.unpack(
+            self._read_at(off_bitmap, self.BITMAP.size, "image header")
+        )
+        setup = self._read_at(off_setup, self.SETUP_MIN, "camera setup")
+        (setup_length,) = struct.unpack_from("<H", setup, self.SETUP_LENGTH_AT)
+        (frame_rate,) = struct.unpack_from("<I", setup, self.SETUP_FRAME_RATE_AT)
+        if compression != 0:
+            kind = {1: "JPEG-compressed", 2: "uninterpolated (raw colour)"}.get(
+                compression, f"compression {compression}"
+            )
+            raise InputError(path, f"is a {kind} cine; grainpipe reads uncompressed cines (save as such in PCC)")
+        if bits not in (8, 16, 24) or width <= 0 or height == 0:
+            raise InputError(path, f"is a cine of {bits}-bit {width} × {height} images, which grainpipe does not read")
+        self._width, self._height, self._bottom_up = width, abs(height), height > 0
+        self._offsets = np.frombuffer(self._read_at(off_offsets, 8 * count, "image offset table"), "<u8")
+        self.timestamps_s = self._timestamps(off_setup + setup_length, off_offsets, count)
+        first = self._image_bytes(0) if count else None
+        self._packed = False
+        if first is not None:
+            pixels = self._width * self._height
+            stored_bits = 8 * len(first) // pixels
+            if stored_bits == 10:
+                raise InputError(path, "holds 10-bit packed images (log-encoded); save the cine as 16-bit in PCC")
+            if stored_bits not in (8, 12, 16, 24):
+                raise InputError(path, f"holds images of {8 * len(first) / pixels:g} bits per pixel")
+            self._packed = stored_bits == 12
+            self._dtype = np.dtype(np.uint8 if stored_bits in (8, 24) else np.uint16)
+        else:
+            self._dtype = np.dtype(np.uint8 if bits in (8, 24) else np.uint16)
+        super().__init__(path, count, (self._height, self._width), self._dtype, bits == 24)
+        if frame_rate > 0:
+            self.attrs["fps"] = float(frame_rate)
+
+    def _timestamps(self, start: int, stop: int, count: int) -> np.ndarray | None:
+        offset = start
+        while offset + 8 <= stop:
+            block_size, kind, _ = struct.unpack("<IHH", self._read_at(offset, 8, "tagged block"))
+            if block_size < 8:
+                return None
+            if kind == self.TIME_ONLY_BLOCK and block_size - 8 >= 8 * count:
+                raw = np.frombuffer(self._read_at(offset + 8, 8 * count, "time block"), "<u8")
+                if not count:
+                    return np.zeros(0)
+                # differences first, in integers: the absolute times (~2⁶² units of 2⁻³² s) overflow float precision
+                return (raw.astype(np.int64) - np.int64(raw[0])).astype(np.float64) / 2.0**32
+            offset += block_size
+        return None
+
+    def _image_bytes(self, index: int) -> bytes | None:
+        """The pixel bytes of image ``index``, or None when the file ends before them."""
+        start = int(self._offsets[index])
+        self._file.seek(start)
+        head = self._file.read(4)
+        if len(head) < 4:
+            return None
+        (annotation,) = struct.unpack("<I", head)
+        self._file.seek(start + annotation - 4)
+        size_bytes = self._file.read(4)
+        if annotation < 8 or len(size_bytes) < 4:
+            return None
+        (size,) = struct.unpack("<I", size_bytes)
+        data = self._file.read(size)
+        return data if len(data) == size and size > 0 else None
+
+    def _frames(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
+        for index in range(start, stop):
+            data = self._image_bytes(index)
+            if data is None:
+                raise MovieBroken(self.path, index, "the cine ends or is corrupt")
+            if self._packed:
+                frame = _unpack_12bit(np.frombuffer(data, np.uint8)).reshape(self._height, self._width)
+            elif self.colour:
+                frame = _grey(np.frombuffer(data, np.uint8).reshape(self._height, self._width, 3))
+            else:
+                frame = np.frombuffer(data, "<" + self._dtype.str[1:]).reshape(self._height, self._width)
+            if self._bottom_up and not self._packed:
+                frame = frame[::-1]
+            yield index, np.ascontiguousarray(frame)
+
+
+def _unpack_12bit(packed: np.ndarray) -> np.ndarray:
+    """Two 12-bit pixels from every three bytes, most significant bits first: ``aaaaaaaa aaaabbbb bbbbbbbb``."""
+    triples = packed.reshape(-1, 3).astype(np.uint16)
+    out = np.empty((len(triples), 2), dtype=np.uint16)
+    out[:, 0] = (triples[:, 0] << 4) | (triples[:, 1] >> 4)
+    out[:, 1] = ((triples[:, 1] & 0x0F) << 8) | triples[:, 2]
+    return out.ravel()
+
+
 def _natural_key(path: Path) -> list[object]:
     return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", path.name)]
 
@@ -303,8 +440,10 @@ def open_movie(path: str | os.PathLike[str], selection: Selection | None = None)
             reader = _TiffReader(path)
         elif suffix in HDF5_SUFFIXES:
             reader = _Hdf5Reader(path)
+        elif suffix in CINE_SUFFIXES:
+            reader = CineReader(path)
         else:
-            known = ", ".join((*VIDEO_SUFFIXES, *TIFF_SUFFIXES, *HDF5_SUFFIXES))
+            known = ", ".join((*VIDEO_SUFFIXES, *TIFF_SUFFIXES, *HDF5_SUFFIXES, *CINE_SUFFIXES))
             raise InputError(path, f"is not a movie format grainpipe reads ({known}, or a folder of images)")
     if reader.frame_count == 0:
         reader.close()

@@ -184,3 +184,18 @@ def test_two_spheres_at_d_and_overlapping_at_0_8_d_are_both_found(rendered, sepa
     for x, y in zip(xs, ys, strict=True):
         _, distance = _nearest(table, x, y)
         assert distance < 0.05 * d, (separation_d, table)
+
+
+def test_a_cine_of_the_same_frames_gives_the_same_detections(movie, tmp_path):
+    from pipeline.readers import open_movie
+    from tests.cine_files import write_cine
+
+    _, avi = movie
+    with open_movie(avi) as reader:
+        frames = np.stack([frame for _, frame in reader])
+    cine = write_cine(tmp_path / "movie.cine", frames[:3], fps=840)
+    for source, out in ((avi, tmp_path / "avi.h5"), (cine, tmp_path / "cine.h5")):
+        assert main(["detect", str(source), "-o", str(out), "--frames", "0:3", "--quiet"]) == 0
+    from_avi, from_cine = open_run(tmp_path / "avi.h5"), open_run(tmp_path / "cine.h5")
+    assert from_avi.table("detections").equals(from_cine.table("detections"))
+    assert from_cine.attrs["fps"] == 840.0

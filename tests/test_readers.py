@@ -13,6 +13,7 @@ import tifffile
 from pipeline.errors import InputError
 from pipeline.readers import MovieBroken, Selection, open_movie, parse_frames
 from synthetic.movie import MovieWriter
+from tests.cine_files import write_cine
 
 
 def frames(count=6, shape=(48, 64), dtype=np.uint8, seed=0):
@@ -144,3 +145,68 @@ def test_pixels_of_a_type_no_camera_writes_are_refused(tmp_path, dtype):
         handle["frames"] = np.zeros((2, 8, 8), dtype=dtype)
     with pytest.raises(InputError, match=f"holds {np.dtype(dtype)} pixels"):
         open_movie(path)
+
+
+def _random_frames(dtype, high, count=5, shape=(24, 32), seed=0):
+    return np.random.default_rng(seed).integers(0, high, (count, *shape)).astype(dtype)
+
+
+@pytest.mark.parametrize(
+    ("dtype", "high", "storage"),
+    [(np.uint8, 256, "native"), (np.uint16, 65536, "native"), (np.uint16, 4096, "packed12")],
+)
+def test_cine_frames_rate_and_timestamps_read_back_exactly(tmp_path, dtype, high, storage):
+    frames = _random_frames(dtype, high)
+    path = write_cine(tmp_path / "movie.cine", frames, fps=840, storage=storage)
+    with open_movie(path) as movie:
+        assert len(movie) == 5 and movie.attrs["fps"] == 840.0 and movie.dtype == np.dtype(dtype)
+        for index, frame in movie:
+            assert np.array_equal(frame, frames[index])
+        assert np.allclose(movie.timestamps_s, np.arange(5) / 840.0, atol=1e-9)
+    with open_movie(path, Selection(start=2, stop=4, rows=(3, 10), columns=(5, 20))) as movie:
+        assert [index for index, _ in movie] == [2, 3]
+
+
+@pytest.mark.parametrize(("dtype", "high", "storage"), [(np.uint8, 256, "native"), (np.uint16, 4096, "packed12")])
+def test_cine_reader_agrees_with_pims(tmp_path, dtype, high, storage):
+    pims = pytest.importorskip("pims")
+    frames = _random_frames(dtype, high, seed=1)
+    path = write_cine(tmp_path / "movie.cine", frames, fps=840, storage=storage)
+    reference = pims.Cine(str(path))
+    try:
+        assert reference.frame_rate == 840 and len(reference) == 5
+        with open_movie(path) as movie:
+            for index, frame in movie:
+                assert np.array_equal(frame, np.asarray(reference[index]))
+                # pims adds seconds since 1970 in floating point, which keeps only ~0.2 µs
+                pims_s = reference.get_time_to_trigger(index) - reference.get_time_to_trigger(0)
+                assert movie.timestamps_s[index] == pytest.approx(pims_s, abs=1e-6)
+    finally:
+        reference.close()
+
+
+def test_a_truncated_cine_breaks_at_its_first_incomplete_frame(tmp_path):
+    frames = _random_frames(np.uint8, 256, count=6)
+    path = write_cine(tmp_path / "movie.cine", frames, fps=840)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) - 10])  # the last frame loses its end
+    delivered = []
+    with open_movie(path) as movie, pytest.raises(MovieBroken) as broken:
+        for index, frame in movie:
+            delivered.append(index)
+            assert np.array_equal(frame, frames[index])
+    assert broken.value.frame == 5 and delivered == [0, 1, 2, 3, 4]
+
+
+def test_cines_grainpipe_cannot_read_are_named(tmp_path):
+    text = tmp_path / "text.cine"
+    text.write_bytes(b"no cine here\n" * 40)
+    with pytest.raises(InputError, match="no 'CI' signature"):
+        open_movie(text)
+    ten_bit = write_cine(tmp_path / "ten.cine", _random_frames(np.uint16, 1024), fps=840, storage="packed10")
+    with pytest.raises(InputError, match="10-bit packed"):
+        open_movie(ten_bit)
+    short = write_cine(tmp_path / "cut.cine", _random_frames(np.uint8, 256), fps=840)
+    short.write_bytes(short.read_bytes()[:200])
+    with pytest.raises(InputError, match="beyond the end of the file"):
+        open_movie(short)

@@ -443,22 +443,19 @@ def track_segments(frame: np.ndarray, particle: np.ndarray, max_gap: int) -> np.
     return labels
 
 
-def lindemann(
-    table: pd.DataFrame, window: np.ndarray, bond_length: float, min_frames: int, max_gap: int
-) -> tuple[float, float, int]:
-    """γ_m = sqrt(<(r − <r>)²>) / L over track segments, all lengths in D.
+def lindemann(table: pd.DataFrame, bond_length: float, min_frames: int, max_gap: int) -> tuple[float, float, int]:
+    """γ_m = sqrt(<(r − <r>)²>) / L over the track segments of a table ``frame, particle, x, y``, lengths in D.
 
     Rows are cut into segments at gaps longer than ``max_gap`` frames; segments of at least ``min_frames`` rows
     count, each weighted by its rows. Returns (γ_m, its standard error over segments by the delta method, segments
     used).
     """
-    rows = table
-    if not len(rows) or not np.isfinite(bond_length) or bond_length <= 0:
+    if not len(table) or not np.isfinite(bond_length) or bond_length <= 0:
         return float("nan"), float("nan"), 0
-    label = track_segments(rows.frame.to_numpy(), rows.particle.to_numpy(), max_gap)
+    label = track_segments(table.frame.to_numpy(), table.particle.to_numpy(), max_gap)
     size = np.bincount(label)
     long = size[label] >= min_frames
-    label, xy = label[long], rows[["x", "y"]].to_numpy()[long]
+    label, xy = label[long], table[["x", "y"]].to_numpy()[long]
     if not len(label):
         return float("nan"), float("nan"), 0
     _, label = np.unique(label, return_inverse=True)
@@ -629,9 +626,7 @@ def measure(
     movie["g_contact_henderson"] = henderson_contact(phi) if phi is not None else np.nan
     if particle is not None:
         positions = pd.DataFrame({"frame": frame, "particle": particle, "x": x, "y": y})
-        gamma, gamma_err, segments = lindemann(
-            positions, window, bond_length, config.min_track_frames, config.max_gap_frames
-        )
+        gamma, gamma_err, segments = lindemann(positions, bond_length, config.min_track_frames, config.max_gap_frames)
         cage, cage_err = cage_lindemann(positions_of, pairs_of, config.cage_lag_frames, bond_length)
     else:
         gamma = gamma_err = cage = cage_err = np.nan

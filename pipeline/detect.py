@@ -41,7 +41,8 @@ class DetectConfig:
     """Detection parameters (defaults in ``configs/detect.toml``).
 
     ``diameter_px`` and ``edge_width_px`` describe the ideal particle fitted, [1 − tanh((r − D/2)/w)]/2;
-    ``iterations`` Gauss–Newton steps refine every sphere (the accuracy knob).
+    Gauss–Newton steps refine every sphere until no centre moves by more than ``tolerance_px`` in a step, or for at
+    most ``iterations`` steps (the accuracy knob: the dense layer at φ = 0.80 needs about 20).
     """
 
     diameter_px: float = bounded(gt=2)
@@ -50,7 +51,8 @@ class DetectConfig:
     smoothing_diameters: float = bounded(gt=0, le=1)
     separation_diameters: float = bounded(gt=0, le=1.5)
     threshold: float = bounded(gt=0, lt=1)
-    iterations: int = bounded(ge=1, le=50)
+    iterations: int = bounded(ge=1, le=100)
+    tolerance_px: float = bounded(gt=0, le=0.5)
     supersample: int = bounded(ge=1, le=16)
 
 
@@ -204,7 +206,8 @@ class Locator:
     def _fit(
         self, image: np.ndarray, plate: float, xs: np.ndarray, ys: np.ndarray, amps: np.ndarray, iterations: int
     ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``iterations`` block-Jacobi Gauss–Newton steps of every sphere against the whole frame's model.
+        """Block-Jacobi Gauss–Newton steps of every sphere against the whole frame's model, at most ``iterations``,
+        until the largest step of a centre is below ``tolerance_px``.
 
         Each step first refits the plate level B by linear least squares: the model is μ = B T + S, with T the
         plate's transmittance Π(1 − α) and S the spheres' light, so B = Σ T (I − S) / Σ T². A percentile is a
@@ -234,6 +237,8 @@ class Locator:
             # Keep steps within a pixel: the linearization holds over the edge width, not beyond.
             steps[:, :2] = np.clip(steps[:, :2], -1.0, 1.0)
             xs, ys, amps = xs + steps[:, 0], ys + steps[:, 1], amps + steps[:, 2]
+            if not len(steps) or np.max(np.abs(steps[:, :2])) < self.config.tolerance_px:
+                break
         return plate, xs, ys, amps, variances
 
     def locate(self, frame: np.ndarray) -> pd.DataFrame:

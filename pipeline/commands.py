@@ -29,6 +29,12 @@ TABLE_SUFFIXES = (".csv", ".parquet")
 ROWS_PER_CHUNK = 1 << 16
 
 
+def _configuration(defaults: Path, args: argparse.Namespace) -> dict:
+    """A stage's configuration: its defaults, then ``--config FILE``, then each ``--set key=value``."""
+    data = merge(read_toml(defaults), read_toml(args.config) if args.config else {})
+    return merge(data, parse_overrides(args.overrides))
+
+
 def _add_info_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run", metavar="RUN.h5", help="a grainpipe run file")
 
@@ -87,8 +93,7 @@ def _add_detect_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _run_detect(args: argparse.Namespace) -> int:
     target = output_path(args.output)
-    data = merge(read_toml(DETECT_DEFAULTS), read_toml(args.config) if args.config else {})
-    data = merge(data, parse_overrides(args.overrides))
+    data = _configuration(DETECT_DEFAULTS, args)
     start, stop = parse_frames(args.frames)
     movie = open_movie(args.movie, Selection(start=start, stop=stop))
     with movie:
@@ -193,8 +198,7 @@ def _run_link(args: argparse.Namespace) -> int:
         known = run.attrs
         attrs = {}
     target = output_path(args.output or args.input)
-    data = merge(read_toml(LINK_DEFAULTS), read_toml(args.config) if args.config else {})
-    data = merge(data, parse_overrides(args.overrides))
+    data = _configuration(LINK_DEFAULTS, args)
     if args.search_range is not None:
         if not np.isfinite(args.search_range) or args.search_range <= 0:
             raise InputError(source, f"--search-range must be a positive number of px, not {args.search_range}")
@@ -304,8 +308,7 @@ def _run_metrics(args: argparse.Namespace) -> int:
         need = " (the Lindemann ratio follows each particle)" if missing == ["particle"] else ""
         raise InputError(source, f"has no column {', '.join(missing)}{need}")
     target = output_path(args.output or args.input)
-    data = merge(read_toml(METRICS_DEFAULTS), read_toml(args.config) if args.config else {})
-    config = build(MetricsConfig, merge(data, parse_overrides(args.overrides)), source=args.config or METRICS_DEFAULTS)
+    config = build(MetricsConfig, _configuration(METRICS_DEFAULTS, args), source=args.config or METRICS_DEFAULTS)
     diameter = args.diameter_px or known.get("diameter_px")
     size = args.window_px or known.get("frame_px") or known.get("sensor_px")
     if not diameter:

@@ -16,6 +16,12 @@ the whole paper cell at φ = 0.80, against freud (the ``bench`` extra) computing
 frames in a box padded to keep its periodic images apart — freud has no open window and no shape factor, so the anchor
 does less work than grainpipe does. It also reports how far freud's local ψ6 is from grainpipe's on the cells kept.
 
+``grainpipe bench detect`` measures detection end to end on rendered movies with known truth — decoding a raw AVI and
+locating every sphere — for the paper window (512², φ = 0.72) and a wide 1024² view of a larger cell (≈ 5000 spheres of
+14 px): frames per second against the bare decode rate of the same file (the anchor) and against
+``trackpy.locate`` on the same frames (the ``bench`` extra), with each method's recall, precision and median
+|error| / CRLB.
+
 ``grainpipe bench simulate`` measures
 
 * the cost of one simulated step of :class:`synthetic.simulate.DrivenLayer` (the bath's kicks through pymunk's batch
@@ -44,14 +50,17 @@ import pandas as pd
 
 from pipeline.cli import Command
 from pipeline.config import build, read_toml
+from pipeline.detect import DetectConfig, Locator
 from pipeline.errors import InputError
 from pipeline.link import Tracker
 from pipeline.metrics import MetricsConfig, Window, measure, voronoi_cells
 from pipeline.particle_model import build_templates, draw_sphere
+from pipeline.readers import open_movie
 from synthetic.movie import MovieWriter
 from synthetic.render import Camera, look_for, render_movie
 from synthetic.scene import Scene, load_scene
 from synthetic.simulate import DrivenLayer, pair_overlaps, simulate, start_layer
+from synthetic.validate import figures, match
 
 SCENES = Path(__file__).resolve().parents[1] / "configs" / "scenes"
 
@@ -492,8 +501,98 @@ def bench_metrics(repeats: int, frames: int) -> str:
     return "\n".join(lines) + "\n"
 
 
+QUICK_RUN = ("run.equilibration_min_s=0.02", "run.steady_tolerance=0.2", "run.freezing_rate_per_s=0.5")
+"""Overrides for a benchmark movie: its statistics do not matter, its cost does."""
+
+WIDE_VIEW = (
+    "cell.radius_mm=70",
+    "camera.window_mm=[87.0, 87.0]",
+    "camera.sensor_px=[1024, 1024]",
+    "particles.phi=0.72",
+)
+"""A 1024² view of a larger cell holding about 5000 spheres of 14 px: the second table of ``bench detect``."""
+
+
+def bench_movie(scene_overrides: Sequence[str], frames: int, folder: Path) -> tuple[Scene, Any, Path]:
+    """Simulate and render a raw AVI of ``frames`` frames; returns the scene, the truth with CRLB, the movie's path."""
+    scene = load_scene(SCENES / "paper.toml", overrides=[*QUICK_RUN, *scene_overrides, f"run.frames={frames}"])
+    truth = simulate(scene).truth
+    images: list[np.ndarray] = []
+    truth = render_movie(truth, scene, images.append)
+    path = folder / f"{scene.camera.sensor_px[0]}.avi"
+    with MovieWriter(path, images[0].shape, images[0].dtype, scene.camera.fps) as movie:
+        for image in images:
+            movie.write(image)
+    return scene, truth, path
+
+
+def _locate_movie(path: Path, locate: Any) -> tuple[float, pd.DataFrame]:
+    """Seconds to decode and locate every frame of a movie, and the detections."""
+    tables = []
+    started = time.perf_counter()
+    with open_movie(path) as movie:
+        for index, frame in movie:
+            table = locate(frame)
+            tables.append(table.assign(frame=index))
+    return time.perf_counter() - started, pd.concat(tables, ignore_index=True)
+
+
+def bench_detect(repeats: int, frames: int) -> str:
+    """Run the detection benchmarks and return the report as Markdown tables."""
+    try:
+        import trackpy
+    except ImportError:
+        raise InputError("trackpy", "is needed as the benchmark's anchor: pip install -e '.[bench]'") from None
+    trackpy.quiet()
+    defaults = read_toml(SCENES.parent / "detect.toml")
+    lines = []
+    with tempfile.TemporaryDirectory() as folder:
+        for label, overrides in (("paper window, φ = 0.72", ("particles.phi=0.72",)), ("wide view", WIDE_VIEW)):
+            scene, truth, path = bench_movie(overrides, frames, Path(folder))
+            diameter = scene.diameter_px
+            width, height = scene.camera.sensor_px
+            locator = Locator(build(DetectConfig, {**defaults, "diameter_px": diameter}, source="detect.toml"))
+            size = int(np.ceil(diameter)) | 1
+            methods = {
+                "grainpipe (least squares, default)": locator.locate,
+                "trackpy.locate": lambda frame, size=size: trackpy.locate(
+                    frame, size, separation=int(0.8 * size), preprocess=True
+                )[["x", "y"]],
+            }
+            decode = decode_rate([frame for _, frame in open_movie(path)], scene.camera.fps, repeats)
+            spheres = truth.groupby("frame").size().mean()
+            lines += [
+                f"## Detection, {label}: {width} × {height} px, {spheres:.0f} spheres recorded per frame "
+                f"(D = {diameter:.1f} px), {frames} frames, decoding a raw AVI included; median of {repeats}",
+                "",
+                "| method | frames/s | ratio to decode | ratio to trackpy | recall | precision "
+                r"| median \|error\| / CRLB (x, y) |",
+                "|---|---|---|---|---|---|---|",
+                f"| raw-AVI decode (anchor) | {decode:.0f} | 1.00 | | | | |",
+            ]
+            rates, found = {}, {}
+            for _ in range(repeats):
+                for name, locate in methods.items():
+                    elapsed, table = _locate_movie(path, locate)
+                    rates.setdefault(name, []).append(frames / elapsed)
+                    found[name] = table
+            trackpy_rate = statistics.median(rates["trackpy.locate"])
+            for name in methods:
+                rate = statistics.median(rates[name])
+                result = figures(match(found[name], truth, diameter, (height, width)), diameter, (height, width))
+                lines.append(
+                    f"| {name} | {rate:.1f} | {rate / decode:.4f} | {rate / trackpy_rate:.2f} | "
+                    f"{result['recall']:.5f} | {result['precision']:.5f} | {result['median_error_over_crlb_x']:.2f}, "
+                    f"{result['median_error_over_crlb_y']:.2f} |"
+                )
+            lines.append("")
+    return "\n".join(lines)
+
+
 def _add_bench_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", choices=["simulate", "render", "link", "metrics"], help="which stage to measure")
+    parser.add_argument(
+        "what", choices=["simulate", "render", "detect", "link", "metrics"], help="which stage to measure"
+    )
     parser.add_argument("--repeats", type=int, default=5, help="interleaved repeats; medians are reported (default 5)")
     parser.add_argument("--steps", type=int, default=200, help="physics steps per timing (default 200)")
     parser.add_argument("--frames", type=int, default=84, help="frames simulated per run (default 84)")
@@ -506,6 +605,8 @@ def _run_bench(args: argparse.Namespace) -> int:
             raise InputError(f"--{name}", "must be at least 1")
     if args.what == "render":
         report = bench_render(args.repeats, args.frames, args.config, args.overrides)
+    elif args.what == "detect":
+        report = bench_detect(args.repeats, args.frames)
     elif args.what == "link":
         report = bench_link(args.repeats, args.frames)
     elif args.what == "metrics":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import tempfile
@@ -13,7 +14,7 @@ import pandas as pd
 
 from pipeline.cli import Command, output_path
 from pipeline.config import build, merge, parse_overrides, read_toml, to_mapping, to_toml
-from pipeline.detect import COLUMNS, DetectConfig, Locator
+from pipeline.detect import COLUMNS, DetectConfig, Locator, estimate_diameter
 from pipeline.errors import InputError
 from pipeline.link import LinkConfig, Tracker
 from pipeline.metrics import MetricsConfig, Window, measure
@@ -87,7 +88,9 @@ def _run_export(args: argparse.Namespace) -> int:
 def _add_detect_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("movie", metavar="MOVIE", help="movie file (.avi .mp4 .mov .tif .h5) or a folder of images")
     parser.add_argument("-o", "--output", required=True, metavar="RUN.h5", help="run file to write (or add to)")
-    parser.add_argument("--diameter-px", type=float, help="sphere diameter in pixels (overrides diameter_px)")
+    parser.add_argument(
+        "--diameter-px", type=float, help="sphere diameter in pixels (default: the movie's, or estimated from it)"
+    )
     parser.add_argument("--frames", metavar="A:B", help="frame range, e.g. 0:100 (default: all)")
 
 
@@ -103,6 +106,15 @@ def _run_detect(args: argparse.Namespace) -> int:
         config = build(DetectConfig, data, source=args.config or DETECT_DEFAULTS)
         if movie.colour and not args.quiet:
             print(f"note: {args.movie} is in colour; frames are converted to grey", file=sys.stderr)
+        estimated = config.diameter_px == 0
+        if estimated:
+            config = dataclasses.replace(config, diameter_px=_estimated_diameter(args.movie, start, config))
+            if not args.quiet:
+                print(
+                    f"note: D = {config.diameter_px:.2f} px, estimated from frame {start} "
+                    "(give --diameter-px to set it)",
+                    file=sys.stderr,
+                )
         locator = Locator(config)
         tables: list[pd.DataFrame] = []
         broken: MovieBroken | None = None
@@ -120,7 +132,8 @@ def _run_detect(args: argparse.Namespace) -> int:
     empty = pd.DataFrame({"frame": np.zeros(0, np.int64), **{name: np.zeros(0) for name in COLUMNS}})
     detections = pd.concat(tables, ignore_index=True) if tables else empty
     source = file_fingerprint(args.movie) if Path(args.movie).is_file() else {"input_path": str(args.movie)}
-    attrs = {**source, "diameter_px": config.diameter_px, "detected_frames": len(tables)}
+    attrs = {**source, "diameter_px": config.diameter_px, "diameter_estimated": estimated}
+    attrs["detected_frames"] = len(tables)
     for key in ("fps", "frame_px"):
         if key in movie.attrs:
             attrs[key] = movie.attrs[key]
@@ -132,6 +145,17 @@ def _run_detect(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(f"detected {len(detections)} spheres in {len(tables)} frames of {args.movie}; wrote {target}")
     return 0
+
+
+def _estimated_diameter(path: str, start: int, config: DetectConfig) -> float:
+    """D in px fitted to the first selected frame of a movie (:func:`pipeline.detect.estimate_diameter`)."""
+    with open_movie(path, Selection(start=start, stop=start + 1)) as first:
+        for index, frame in first:
+            try:
+                return estimate_diameter(frame, config)
+            except ValueError as error:
+                raise InputError(path, f"frame {index}: cannot estimate D ({error}); give --diameter-px") from None
+    raise InputError(path, f"frame {start}: cannot estimate D (no frame); give --diameter-px")
 
 
 def _add_link_arguments(parser: argparse.ArgumentParser) -> None:

@@ -20,6 +20,7 @@ Units: pixels, origin at the centre of pixel (0, 0), x to the right, y down; lev
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -40,12 +41,13 @@ COLUMNS = ("x", "y", "mass", "size", "ecc", "signal", "ep")
 class DetectConfig:
     """Detection parameters (defaults in ``configs/detect.toml``).
 
-    ``diameter_px`` and ``edge_width_px`` describe the ideal particle fitted, [1 − tanh((r − D/2)/w)]/2;
+    ``diameter_px`` and ``edge_width_px`` describe the ideal particle fitted, [1 − tanh((r − D/2)/w)]/2
+    (``diameter_px`` 0: estimate D from the movie, :func:`estimate_diameter`);
     Gauss–Newton steps refine every sphere until no centre moves by more than ``tolerance_px`` in a step, or for at
     most ``iterations`` steps (the accuracy knob: the dense layer at φ = 0.80 needs about 20).
     """
 
-    diameter_px: float = bounded(gt=2)
+    diameter_px: float = bounded(ge=0)
     edge_width_px: float = bounded(gt=0)
     look: Literal["disk"]
     smoothing_diameters: float = bounded(gt=0, le=1)
@@ -53,6 +55,11 @@ class DetectConfig:
     threshold: float = bounded(gt=0, lt=1)
     iterations: int = bounded(ge=1, le=100)
     tolerance_px: float = bounded(gt=0, le=0.5)
+
+    def problems(self):
+        if 0 < self.diameter_px <= 4:
+            yield "diameter_px", "must exceed 4 px (or be 0 to estimate D from the movie)"
+
     supersample: int = bounded(ge=1, le=16)
 
 
@@ -128,6 +135,8 @@ class Locator:
     """
 
     def __init__(self, config: DetectConfig) -> None:
+        if not config.diameter_px > 4:
+            raise ValueError(f"a Locator needs D in px, not {config.diameter_px} (see estimate_diameter)")
         self.config = config
         look = Look(
             kind=config.look,
@@ -241,15 +250,15 @@ class Locator:
                 break
         return plate, xs, ys, amps, variances
 
-    def locate(self, frame: np.ndarray) -> pd.DataFrame:
-        """Detect and fit every sphere of one frame; a table with the columns of :data:`COLUMNS`."""
+    def _fit_frame(self, frame: np.ndarray) -> tuple | None:
+        """The fitted frame: (image, plate, x, y, peak, variances) of the spheres kept, or None without any."""
         image = np.ascontiguousarray(frame, dtype=np.float32)
         plate, top = self.levels(image)
         if not top > plate:  # a uniform frame holds no sphere
-            return _empty()
+            return None
         xs, ys = self.candidates(image, plate, top - plate)
         if len(xs) == 0:
-            return _empty()
+            return None
         amps = np.full(len(xs), top, dtype=np.float64)
         start_x, start_y = xs.copy(), ys.copy()
         # Half the steps, then spheres the model still misses (most often those cut by the frame's edge, whose
@@ -272,7 +281,14 @@ class Locator:
         moved = np.hypot(xs - start_x, ys - start_y)
         good = np.isfinite(xs) & np.isfinite(ys) & (moved < limit) & (amps > plate)
         good &= np.all(np.isfinite(variances), axis=1)
-        xs, ys, amps, variances = xs[good], ys[good], amps[good], variances[good]
+        return image, plate, xs[good], ys[good], amps[good], variances[good]
+
+    def locate(self, frame: np.ndarray) -> pd.DataFrame:
+        """Detect and fit every sphere of one frame; a table with the columns of :data:`COLUMNS`."""
+        fitted = self._fit_frame(frame)
+        if fitted is None:
+            return _empty()
+        image, plate, xs, ys, amps, variances = fitted
         mass = (amps - plate) * float(self.alpha[0, 0, 0].sum())
         ep = np.sqrt(variances.mean(axis=1))
         size, ecc = _moments(image - plate, xs, ys, 0.5 * self.config.diameter_px)
@@ -280,6 +296,59 @@ class Locator:
             {"x": xs, "y": ys, "mass": mass, "size": size, "ecc": ecc, "signal": amps - plate, "ep": ep}
         )
         return table[np.isfinite(table.to_numpy()).all(axis=1)].reset_index(drop=True)
+
+    def misfit(self, frame: np.ndarray) -> float:
+        """Mean squared residual of the fitted model over the frame (digital numbers squared); inf without spheres."""
+        fitted = self._fit_frame(frame)
+        if fitted is None or not len(fitted[2]):
+            return float("inf")
+        image, plate, xs, ys, amps, _ = fitted
+        residual = image - self.model(image.shape, plate, xs, ys, amps)
+        return float(np.mean(residual.astype(np.float64) ** 2))
+
+
+def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: float = 0.02) -> float:
+    """The sphere diameter D in px that fits one frame best, for movies whose D is not known.
+
+    A first guess is twice the median of the local maxima of the distance transform of the frame thresholded halfway
+    between plate and spheres (the inscribed radius of each disk, whether or not it touches others; a few per cent
+    low). Then D is the minimum of the fit's mean squared residual (:meth:`Locator.misfit`) over [0.9, 1.25] × that
+    guess, by golden-section search to ``tolerance_px``, with coarser templates (supersample 2) and at most 10 steps.
+
+    Raises
+    ------
+    ValueError
+        If the frame shows no sphere.
+    """
+    image = np.ascontiguousarray(frame, dtype=np.float32)
+    low, high = np.percentile(image, [5.0, 99.5])
+    if not high > low:
+        raise ValueError("the frame is uniform")
+    mask = (image > 0.5 * (low + high)).astype(np.uint8)
+    distance = cv2.distanceTransform(mask, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    peaks = distance[(distance >= cv2.dilate(distance, np.ones((3, 3), np.uint8))) & (distance > 2.0)]
+    if not len(peaks):
+        raise ValueError("no sphere of more than 4 px is seen")
+    guess = 2.0 * float(np.median(peaks))
+
+    def misfit(diameter: float) -> float:
+        trial = dataclasses.replace(config, diameter_px=diameter, supersample=2, iterations=min(config.iterations, 10))
+        return Locator(trial).misfit(image)
+
+    ratio = (math.sqrt(5.0) - 1.0) / 2.0
+    a, b = 0.9 * guess, 1.25 * guess
+    c, d = b - ratio * (b - a), a + ratio * (b - a)
+    fc, fd = misfit(c), misfit(d)
+    while b - a > tolerance_px:
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - ratio * (b - a)
+            fc = misfit(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + ratio * (b - a)
+            fd = misfit(d)
+    return 0.5 * (a + b)
 
 
 def _vertex(image: np.ndarray, rows: np.ndarray, cols: np.ndarray, axis: int) -> np.ndarray:

@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 
 from pipeline.cli import main
 from pipeline.config import build, read_toml
-from pipeline.detect import COLUMNS, DetectConfig, Locator
+from pipeline.detect import COLUMNS, DetectConfig, Locator, estimate_diameter
 from pipeline.store import open_run
 from synthetic.render import Camera, FrameInput, frame_inputs
 from synthetic.simulate import simulate
@@ -58,7 +58,7 @@ def test_finds_every_sphere_and_reaches_the_cramer_rao_bound(rendered):
 
 
 def test_uniform_and_empty_frames_give_no_detection():
-    locator = Locator(config())
+    locator = Locator(config(diameter_px=40.65))
     assert len(locator.locate(np.full((64, 64), 37, dtype=np.uint8))) == 0
     assert len(locator.locate(np.zeros((64, 64), dtype=np.uint16))) == 0
 
@@ -199,3 +199,21 @@ def test_a_cine_of_the_same_frames_gives_the_same_detections(movie, tmp_path):
     from_avi, from_cine = open_run(tmp_path / "avi.h5"), open_run(tmp_path / "cine.h5")
     assert from_avi.table("detections").equals(from_cine.table("detections"))
     assert from_cine.attrs["fps"] == 840.0
+
+
+def test_the_diameter_is_estimated_from_a_frame_within_half_a_percent(rendered):
+    scene, frames = rendered
+    estimate = estimate_diameter(frames[0][0], config())
+    assert abs(estimate / scene.diameter_px - 1.0) < 0.005, (estimate, scene.diameter_px)
+    with pytest.raises(ValueError, match="uniform"):
+        estimate_diameter(np.full((64, 64), 9, dtype=np.uint8), config())
+
+
+def test_detect_estimates_d_when_the_movie_does_not_say_it(movie, tmp_path, capsys):
+    _, avi = movie
+    out = tmp_path / "run.h5"
+    assert main(["detect", str(avi), "-o", str(out), "--frames", "0:1"]) == 0
+    note = [line for line in capsys.readouterr().err.splitlines() if "estimated" in line]
+    assert len(note) == 1 and "give --diameter-px" in note[0]
+    run = open_run(out)
+    assert run.attrs["diameter_estimated"] and abs(run.attrs["diameter_px"] / 40.6528 - 1.0) < 0.005

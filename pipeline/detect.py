@@ -29,6 +29,7 @@ import cv2
 import numba
 import numpy as np
 import pandas as pd
+from scipy.optimize import minimize_scalar
 from scipy.spatial import cKDTree
 
 from pipeline.config import bounded
@@ -55,12 +56,11 @@ class DetectConfig:
     threshold: float = bounded(gt=0, lt=1)
     iterations: int = bounded(ge=1, le=100)
     tolerance_px: float = bounded(gt=0, le=0.5)
+    supersample: int = bounded(ge=1, le=16)
 
     def problems(self):
         if 0 < self.diameter_px <= 4:
             yield "diameter_px", "must exceed 4 px (or be 0 to estimate D from the movie)"
-
-    supersample: int = bounded(ge=1, le=16)
 
 
 @numba.njit(nogil=True, cache=True, fastmath=True)
@@ -313,7 +313,8 @@ def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: flo
     A first guess is twice the median of the local maxima of the distance transform of the frame thresholded halfway
     between plate and spheres (the inscribed radius of each disk, whether or not it touches others; a few per cent
     low). Then D is the minimum of the fit's mean squared residual (:meth:`Locator.misfit`) over [0.9, 1.25] × that
-    guess, by golden-section search to ``tolerance_px``, with coarser templates (supersample 2) and at most 10 steps.
+    guess, by Brent's bounded search (:func:`scipy.optimize.minimize_scalar`) to ``tolerance_px``, with coarser
+    templates (supersample 2) and at most 10 steps.
 
     Raises
     ------
@@ -335,20 +336,10 @@ def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: flo
         trial = dataclasses.replace(config, diameter_px=diameter, supersample=2, iterations=min(config.iterations, 10))
         return Locator(trial).misfit(image)
 
-    ratio = (math.sqrt(5.0) - 1.0) / 2.0
-    a, b = 0.9 * guess, 1.25 * guess
-    c, d = b - ratio * (b - a), a + ratio * (b - a)
-    fc, fd = misfit(c), misfit(d)
-    while b - a > tolerance_px:
-        if fc < fd:
-            b, d, fd = d, c, fc
-            c = b - ratio * (b - a)
-            fc = misfit(c)
-        else:
-            a, c, fc = c, d, fd
-            d = a + ratio * (b - a)
-            fd = misfit(d)
-    return 0.5 * (a + b)
+    best = minimize_scalar(
+        misfit, bounds=(0.9 * guess, 1.25 * guess), method="bounded", options={"xatol": tolerance_px}
+    )
+    return float(best.x)
 
 
 def _vertex(image: np.ndarray, rows: np.ndarray, cols: np.ndarray, axis: int) -> np.ndarray:

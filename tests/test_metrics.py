@@ -156,7 +156,7 @@ def test_local_measures_are_unchanged_by_a_rotation(angle, seed):
     points = triangular(16, 16) + rng.normal(0, 0.08, (256, 2))
     centred = points - points.mean(axis=0)
     turn = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
-    big = np.array([-1e3, -1e3, 1e3, 1e3])  # far away: the same cells are kept whatever the angle
+    big = np.array([-1e12, -1e12, 1e12, 1e12])  # so far away that no cell reaches it, whatever the angle
     before = voronoi_cells(centred, big)
     after = voronoi_cells(centred @ turn.T, big)
     assert np.array_equal(before.kept, after.kept)

@@ -74,6 +74,12 @@ class RunFile:
     def has_table(self, name: str) -> bool:
         return name in self.table_paths
 
+    def _table_path(self, name: str) -> str:
+        if name not in self.table_paths:
+            have = ", ".join(self.table_paths) or "none"
+            raise InputError(self.path, f"has no table '{name}' (tables in the file: {have})")
+        return self.table_paths[name]
+
     def table(self, name: str) -> pd.DataFrame:
         """One table as a DataFrame, its columns in the order they were written.
 
@@ -82,11 +88,9 @@ class RunFile:
         InputError
             If the file holds no table of that name.
         """
-        if name not in self.table_paths:
-            have = ", ".join(self.table_paths) or "none"
-            raise InputError(self.path, f"has no table '{name}' (tables in the file: {have})")
+        path = self._table_path(name)
         with _open_for_reading(self.path) as handle:
-            group = handle[self.table_paths[name]]
+            group = handle[path]
             order = [str(column) for column in group.attrs["columns"]]
             return pd.DataFrame({column: group[column][()] for column in order})
 
@@ -103,12 +107,10 @@ class RunFile:
         InputError
             If the table is missing, lacks a column, or its ``frame`` column is not sorted.
         """
-        if name not in self.table_paths:
-            have = ", ".join(self.table_paths) or "none"
-            raise InputError(self.path, f"has no table '{name}' (tables in the file: {have})")
+        path = self._table_path(name)
         columns = list(columns)
         with _open_for_reading(self.path) as handle:
-            group = handle[self.table_paths[name]]
+            group = handle[path]
             missing = [column for column in ["frame", *columns] if column not in group]
             if missing:
                 raise InputError(self.path, f"table '{name}' has no column {', '.join(missing)}")

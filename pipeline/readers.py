@@ -167,14 +167,23 @@ def _grey(frame: np.ndarray, order: str = "bgr") -> np.ndarray:
 
 
 class _VideoReader(MovieReader):
+    """AVI / MP4 / MOV through OpenCV's FFmpeg backend. A grey movie is read as stored (OpenCV's conversion to BGR
+    would triple the pixels and take most of the decoding time); anything else is decoded to BGR and made grey."""
+
     def __init__(self, path: Path) -> None:
-        capture = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+        capture = self._open(path, raw=True)
         if not capture.isOpened():
             raise InputError(path, "is not a video OpenCV can open (corrupt, empty or not a movie)")
         count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
         fps = float(capture.get(cv2.CAP_PROP_FPS))
+        size = (int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT)), int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)))
         ok, first = capture.read()
         capture.release()
+        self.raw = ok and first is not None and first.ndim == 2 and first.shape == size
+        if ok and not self.raw:
+            capture = self._open(path, raw=False)
+            ok, first = capture.read()
+            capture.release()
         if not ok or first is None:
             raise InputError(path, "holds no readable frame")
         if count <= 0:
@@ -186,8 +195,15 @@ class _VideoReader(MovieReader):
         if fps > 0:
             self.attrs["fps"] = fps
 
+    @staticmethod
+    def _open(path: Path, raw: bool) -> cv2.VideoCapture:
+        capture = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+        if raw:
+            capture.set(cv2.CAP_PROP_CONVERT_RGB, 0)
+        return capture
+
     def _frames(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
-        capture = cv2.VideoCapture(str(self.path), cv2.CAP_FFMPEG)
+        capture = self._open(self.path, raw=self.raw)
         try:
             if start:
                 capture.set(cv2.CAP_PROP_POS_FRAMES, start)
@@ -195,7 +211,7 @@ class _VideoReader(MovieReader):
                 ok, frame = capture.read()
                 if not ok or frame is None:
                     raise MovieBroken(self.path, index, "the movie ends or is corrupt")
-                yield index, _grey(frame) if self.colour or frame.ndim == 3 else frame
+                yield index, _grey(frame) if frame.ndim == 3 else frame
         finally:
             capture.release()
 

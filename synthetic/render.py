@@ -30,11 +30,8 @@ thread that renders them.
 from __future__ import annotations
 
 import math
-import os
 import threading
-from collections import deque
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -44,6 +41,7 @@ import numpy as np
 import pandas as pd
 from scipy.ndimage import gaussian_filter
 
+from pipeline.parallel import ordered_map
 from pipeline.particle_model import (
     TAIL,
     Look,
@@ -550,12 +548,8 @@ def render_movie(
     """
     camera = Camera(scene)
     frames, inputs = frame_inputs(truth, scene)
-    workers = workers or os.cpu_count() or 1
     bounds_x, bounds_y = [], []
-    with (
-        ThreadPoolExecutor(max_workers=workers) as pool,
-        (progress or NoProgress)(total=len(frames), desc="render") as bar,
-    ):
+    with (progress or NoProgress)(total=len(frames), desc="render") as bar:
 
         def job(index: int) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
             expected = camera.expected(inputs[index], out=camera._scratch("expected", camera.plate.shape))
@@ -564,13 +558,11 @@ def render_movie(
                 return image, None, None
             return (image, *camera.crlb(inputs[index], expected))
 
-        pending: deque = deque()
-        for index in range(len(frames)):
-            pending.append(pool.submit(job, index))
-            if len(pending) > 2 * workers:
-                _deliver(pending.popleft(), sink, bounds_x, bounds_y, bar)
-        while pending:
-            _deliver(pending.popleft(), sink, bounds_x, bounds_y, bar)
+        for image, crlb_x, crlb_y in ordered_map(job, range(len(frames)), workers):
+            sink(image)
+            bounds_x.append(crlb_x)
+            bounds_y.append(crlb_y)
+            bar.update(1)
     table = truth.drop(columns=["crlb_x", "crlb_y"], errors="ignore")
     table = table.sort_values(["frame", "particle"], kind="stable").reset_index(drop=True)
     table["x"] = np.concatenate([frame.x for frame in inputs])
@@ -579,11 +571,3 @@ def render_movie(
         table["crlb_x"] = np.concatenate(bounds_x)
         table["crlb_y"] = np.concatenate(bounds_y)
     return table
-
-
-def _deliver(future: Any, sink: Callable[[np.ndarray], None], bounds_x: list, bounds_y: list, bar: Any) -> None:
-    image, crlb_x, crlb_y = future.result()
-    sink(image)
-    bounds_x.append(crlb_x)
-    bounds_y.append(crlb_y)
-    bar.update(1)

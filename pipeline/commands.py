@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import re
 import sys
 import tempfile
 from pathlib import Path
@@ -14,10 +15,11 @@ import pandas as pd
 
 from pipeline.cli import Command, output_path
 from pipeline.config import build, merge, parse_overrides, read_toml, to_mapping, to_toml
-from pipeline.detect import COLUMNS, DetectConfig, Locator, estimate_diameter
+from pipeline.detect import COLUMNS, DetectConfig, estimate_diameter, make_locator
 from pipeline.errors import InputError
 from pipeline.link import LinkConfig, Tracker
 from pipeline.metrics import MetricsConfig, Window, measure
+from pipeline.parallel import default_workers, ordered_map
 from pipeline.progress import progress
 from pipeline.readers import MovieBroken, Selection, open_movie, parse_frames
 from pipeline.store import CONFIG_ATTR_PREFIX, StreamedTable, file_fingerprint, open_run, publish, write_stage
@@ -92,13 +94,56 @@ def _add_detect_arguments(parser: argparse.ArgumentParser) -> None:
         "--diameter-px", type=float, help="sphere diameter in pixels (default: the movie's, or estimated from it)"
     )
     parser.add_argument("--frames", metavar="A:B", help="frame range, e.g. 0:100 (default: all)")
+    parser.add_argument(
+        "--region",
+        metavar="X0:X1,Y0:Y1",
+        help="detect only in columns X0:X1 and rows Y0:Y1 (px); positions stay in the whole frame's pixels",
+    )
+    parser.add_argument(
+        "--method",
+        choices=("fast", "accurate"),
+        help="fast: each sphere fitted on its own edge (real time); accurate: the whole frame's model jointly "
+        "(default: the configuration's, fast)",
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        metavar="N",
+        help=f"threads detecting frames (default: one per core, {default_workers()})",
+    )
+
+
+def parse_region(text: str | None) -> tuple[tuple[int, int], tuple[int, int]] | None:
+    """A ``--region X0:X1,Y0:Y1`` as ((column start, stop), (row start, stop)), or None for the whole frame.
+
+    Examples
+    --------
+    >>> parse_region("10:200,0:128")
+    ((10, 200), (0, 128))
+    """
+    if text is None:
+        return None
+    match = re.fullmatch(r"\s*(\d+)\s*:\s*(\d+)\s*,\s*(\d+)\s*:\s*(\d+)\s*", text)
+    if not match:
+        raise InputError("--region", f"'{text}' is not X0:X1,Y0:Y1 in pixels")
+    x0, x1, y0, y1 = (int(value) for value in match.groups())
+    if x1 <= x0 or y1 <= y0:
+        raise InputError("--region", f"'{text}' is empty (each end must come after its start)")
+    return (x0, x1), (y0, y1)
 
 
 def _run_detect(args: argparse.Namespace) -> int:
     target = output_path(args.output)
     data = _configuration(DETECT_DEFAULTS, args)
+    if args.method:
+        data["method"] = args.method
+    if args.workers is not None and args.workers < 1:
+        raise InputError("--workers", f"must be at least 1, not {args.workers}")
     start, stop = parse_frames(args.frames)
-    movie = open_movie(args.movie, Selection(start=start, stop=stop))
+    region = parse_region(args.region)
+    columns, rows = region if region else (None, None)
+    movie = open_movie(args.movie, Selection(start=start, stop=stop, rows=rows, columns=columns))
+    offset = np.array([columns[0] if columns else 0, rows[0] if rows else 0, 0, 0, 0, 0, 0], dtype=float)
     with movie:
         diameter = args.diameter_px or movie.attrs.get("diameter_px")
         if diameter is not None:
@@ -108,48 +153,85 @@ def _run_detect(args: argparse.Namespace) -> int:
             print(f"note: {args.movie} is in colour; frames are converted to grey", file=sys.stderr)
         estimated = config.diameter_px == 0
         if estimated:
-            config = dataclasses.replace(config, diameter_px=_estimated_diameter(args.movie, start, config))
+            config = dataclasses.replace(config, diameter_px=_estimated_diameter(args.movie, movie.selection, config))
             if not args.quiet:
                 print(
                     f"note: D = {config.diameter_px:.2f} px, estimated from frame {start} "
                     "(give --diameter-px to set it)",
                     file=sys.stderr,
                 )
-        locator = Locator(config)
-        tables: list[pd.DataFrame] = []
-        broken: MovieBroken | None = None
-        frame = None
-        try:
-            for index, frame in progress(movie, total=len(movie), desc="detect", quiet=args.quiet):
-                table = locator.locate(frame)
-                table.insert(0, "frame", np.full(len(table), index, dtype=np.int64))
-                tables.append(table)
-        except MovieBroken as error:
-            broken = error
-    if tables and frame is not None:
-        height, width = frame.shape[:2]
-        movie.attrs.setdefault("frame_px", [int(width), int(height)])
-    empty = pd.DataFrame({"frame": np.zeros(0, np.int64), **{name: np.zeros(0) for name in COLUMNS}})
-    detections = pd.concat(tables, ignore_index=True) if tables else empty
-    source = file_fingerprint(args.movie) if Path(args.movie).is_file() else {"input_path": str(args.movie)}
-    attrs = {**source, "diameter_px": config.diameter_px, "diameter_estimated": estimated}
-    attrs["detected_frames"] = len(tables)
-    for key in ("fps", "frame_px"):
-        if key in movie.attrs:
-            attrs[key] = movie.attrs[key]
-    write_stage(target, "detections", {"detections": detections}, attrs=attrs, config_toml=to_toml(to_mapping(config)))
-    if broken is not None:
+        locator = make_locator(config)
+        counts = {"frames": 0, "rows": 0}
+        broken: list[MovieBroken] = []
+
+        def locate(item: tuple[int, np.ndarray]) -> tuple[int, np.ndarray]:
+            index, frame = item
+            return index, locator.locate_array(frame) + offset
+
+        def chunks():
+            found: list[np.ndarray] = []
+            indices: list[np.ndarray] = []
+            pending_rows = 0
+            try:
+                for index, rows_of_frame in progress(
+                    ordered_map(locate, movie, args.workers), total=len(movie), desc="detect", quiet=args.quiet
+                ):
+                    found.append(rows_of_frame)
+                    indices.append(np.full(len(rows_of_frame), index, dtype=np.int64))
+                    counts["frames"] += 1
+                    pending_rows += len(rows_of_frame)
+                    if pending_rows >= ROWS_PER_CHUNK:
+                        yield _detections_chunk(indices, found)
+                        counts["rows"] += pending_rows
+                        found, indices, pending_rows = [], [], 0
+            except MovieBroken as error:
+                broken.append(error)
+            counts["rows"] += pending_rows
+            yield _detections_chunk(indices, found)
+
+        height, width = movie.full_shape
+        source = file_fingerprint(args.movie) if Path(args.movie).is_file() else {"input_path": str(args.movie)}
+        attrs = {
+            **source,
+            "diameter_px": config.diameter_px,
+            "diameter_estimated": estimated,
+            "detect_method": config.method,
+        }
+        attrs["frame_px"] = [int(width), int(height)]
+        if region:
+            attrs["region_px"] = [*columns, *rows]
+        if "fps" in movie.attrs:
+            attrs["fps"] = movie.attrs["fps"]
+        write_stage(
+            target,
+            "detections",
+            {"detections": StreamedTable(chunks())},
+            attrs=attrs,
+            config_toml=to_toml(to_mapping(config)),
+            late_attrs=lambda: {"detected_frames": counts["frames"]},
+        )
+    if broken:
         raise InputError(
-            broken.source, f"{broken.problem}; the detections of the {len(tables)} frames before it are in {target}"
+            broken[0].source,
+            f"{broken[0].problem}; the detections of the {counts['frames']} frames before it are in {target}",
         )
     if not args.quiet:
-        print(f"detected {len(detections)} spheres in {len(tables)} frames of {args.movie}; wrote {target}")
+        print(f"detected {counts['rows']} spheres in {counts['frames']} frames of {args.movie}; wrote {target}")
     return 0
 
 
-def _estimated_diameter(path: str, start: int, config: DetectConfig) -> float:
-    """D in px fitted to the first selected frame of a movie (:func:`pipeline.detect.estimate_diameter`)."""
-    with open_movie(path, Selection(start=start, stop=start + 1)) as first:
+def _detections_chunk(indices: list[np.ndarray], found: list[np.ndarray]) -> pd.DataFrame:
+    """One chunk of the detections table from per-frame index and row arrays."""
+    rows = np.concatenate(found) if found else np.zeros((0, len(COLUMNS)))
+    chunk = pd.DataFrame(rows, columns=list(COLUMNS))
+    chunk.insert(0, "frame", np.concatenate(indices) if indices else np.zeros(0, dtype=np.int64))
+    return chunk
+
+
+def _estimated_diameter(path: str, selection: Selection, config: DetectConfig) -> float:
+    """D in px fitted to the first selected frame and region of a movie (:func:`pipeline.detect.estimate_diameter`)."""
+    start = selection.start
+    with open_movie(path, dataclasses.replace(selection, stop=start + 1)) as first:
         for index, frame in first:
             try:
                 return estimate_diameter(frame, config)

@@ -1,6 +1,14 @@
 """Detection and sub-pixel localization of spheres in one frame, by least-squares fitting of the particle model.
 
-Method (after the convolution-based least-squares method of the authors' lab, M. D. Shattuck, Levich Institute):
+Two methods fit the ideal particle (after the convolution-based least-squares method of the authors' lab,
+M. D. Shattuck, Levich Institute); ``method`` in :class:`DetectConfig` picks one, :func:`make_locator` builds it:
+
+* ``fast`` (the default, :mod:`pipeline.edge_fit`): every sphere fitted on its own edge annulus, neighbours held
+  fixed, two Gauss–Newton steps — real time for the camera.
+* ``accurate`` (:class:`JointFitLocator`, below): every sphere refined against the model of the whole frame until no
+  centre moves by ``tolerance_px``; it also serves the estimate of D.
+
+The accurate method:
 
 1. **Levels.** The plate level B and the sphere level start as the 5th and 99.5th percentiles of the frame; B is
    refitted by linear least squares at every step of the fit.
@@ -33,6 +41,7 @@ from scipy.optimize import minimize_scalar
 from scipy.spatial import cKDTree
 
 from pipeline.config import bounded
+from pipeline.edge_fit import EdgeFitLocator
 from pipeline.particle_model import TAIL, Look, build_templates, composite, lerp, phase_of, row_spans, solid_spans
 
 COLUMNS = ("x", "y", "mass", "size", "ecc", "signal", "ep")
@@ -42,18 +51,21 @@ COLUMNS = ("x", "y", "mass", "size", "ecc", "signal", "ep")
 class DetectConfig:
     """Detection parameters (defaults in ``configs/detect.toml``).
 
-    ``diameter_px`` and ``edge_width_px`` describe the ideal particle fitted, [1 − tanh((r − D/2)/w)]/2
-    (``diameter_px`` 0: estimate D from the movie, :func:`estimate_diameter`);
-    Gauss–Newton steps refine every sphere until no centre moves by more than ``tolerance_px`` in a step, or for at
-    most ``iterations`` steps (the accuracy knob: the dense layer at φ = 0.80 needs about 20).
+    ``method`` is ``fast`` or ``accurate`` (module docstring). ``diameter_px`` and ``edge_width_px`` describe the
+    ideal particle fitted, [1 − tanh((r − D/2)/w)]/2 (``diameter_px`` 0: estimate D from the movie,
+    :func:`estimate_diameter`). The fast method takes ``fast_steps`` Gauss–Newton steps; the accurate one steps
+    until no centre moves by more than ``tolerance_px``, or for at most ``iterations`` steps (the dense layer at
+    φ = 0.80 needs about 20).
     """
 
+    method: Literal["fast", "accurate"]
     diameter_px: float = bounded(ge=0)
     edge_width_px: float = bounded(gt=0)
     look: Literal["disk"]
     smoothing_diameters: float = bounded(gt=0, le=1)
     separation_diameters: float = bounded(gt=0, le=1.5)
     threshold: float = bounded(gt=0, lt=1)
+    fast_steps: int = bounded(ge=1, le=20)
     iterations: int = bounded(ge=1, le=100)
     tolerance_px: float = bounded(gt=0, le=0.5)
     supersample: int = bounded(ge=1, le=16)
@@ -125,8 +137,8 @@ def _gauss_newton(residual, plate, xs, ys, amps, dadx, dady, alpha, phases, cent
     return steps, variances
 
 
-class Locator:
-    """Finds and fits the spheres of frames of one movie; the model templates are built once.
+class JointFitLocator:
+    """The accurate method: finds and fits the spheres of frames of one movie; the model templates are built once.
 
     Parameters
     ----------
@@ -136,7 +148,7 @@ class Locator:
 
     def __init__(self, config: DetectConfig) -> None:
         if not config.diameter_px > 4:
-            raise ValueError(f"a Locator needs D in px, not {config.diameter_px} (see estimate_diameter)")
+            raise ValueError(f"a locator needs D in px, not {config.diameter_px} (see estimate_diameter)")
         self.config = config
         look = Look(
             kind=config.look,
@@ -297,6 +309,10 @@ class Locator:
         )
         return table[np.isfinite(table.to_numpy()).all(axis=1)].reset_index(drop=True)
 
+    def locate_array(self, frame: np.ndarray) -> np.ndarray:
+        """:meth:`locate` as an array of rows in the order of :data:`COLUMNS`."""
+        return self.locate(frame).to_numpy()
+
     def misfit(self, frame: np.ndarray) -> float:
         """Mean squared residual of the fitted model over the frame (digital numbers squared); inf without spheres."""
         fitted = self._fit_frame(frame)
@@ -312,9 +328,9 @@ def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: flo
 
     A first guess is twice the median of the local maxima of the distance transform of the frame thresholded halfway
     between plate and spheres (the inscribed radius of each disk, whether or not it touches others; a few per cent
-    low). Then D is the minimum of the fit's mean squared residual (:meth:`Locator.misfit`) over [0.9, 1.25] × that
-    guess, by Brent's bounded search (:func:`scipy.optimize.minimize_scalar`) to ``tolerance_px``, with coarser
-    templates (supersample 2) and at most 10 steps.
+    low). Then D is the minimum of the fit's mean squared residual (:meth:`JointFitLocator.misfit`) over
+    [0.9, 1.25] × that guess, by Brent's bounded search (:func:`scipy.optimize.minimize_scalar`) to
+    ``tolerance_px``, with coarser templates (supersample 2) and at most 10 steps.
 
     Raises
     ------
@@ -334,12 +350,42 @@ def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: flo
 
     def misfit(diameter: float) -> float:
         trial = dataclasses.replace(config, diameter_px=diameter, supersample=2, iterations=min(config.iterations, 10))
-        return Locator(trial).misfit(image)
+        return JointFitLocator(trial).misfit(image)
 
     best = minimize_scalar(
         misfit, bounds=(0.9 * guess, 1.25 * guess), method="bounded", options={"xatol": tolerance_px}
     )
     return float(best.x)
+
+
+class FastLocator:
+    """The fast method (:class:`pipeline.edge_fit.EdgeFitLocator`) behind the interface of :class:`JointFitLocator`."""
+
+    def __init__(self, config: DetectConfig) -> None:
+        if not config.diameter_px > 4:
+            raise ValueError(f"a locator needs D in px, not {config.diameter_px} (see estimate_diameter)")
+        self.config = config
+        self.edges = EdgeFitLocator(
+            diameter_px=config.diameter_px,
+            edge_width_px=config.edge_width_px,
+            smoothing_diameters=config.smoothing_diameters,
+            separation_diameters=config.separation_diameters,
+            threshold=config.threshold,
+            steps=config.fast_steps,
+        )
+
+    def locate_array(self, frame: np.ndarray) -> np.ndarray:
+        """Every sphere of one frame as rows in the order of :data:`COLUMNS`; all finite."""
+        return self.edges.locate_array(frame)
+
+    def locate(self, frame: np.ndarray) -> pd.DataFrame:
+        """Every sphere of one frame; a table with the columns of :data:`COLUMNS`."""
+        return pd.DataFrame(self.locate_array(frame), columns=list(COLUMNS))
+
+
+def make_locator(config: DetectConfig) -> FastLocator | JointFitLocator:
+    """The locator of ``config.method``."""
+    return FastLocator(config) if config.method == "fast" else JointFitLocator(config)
 
 
 def _vertex(image: np.ndarray, rows: np.ndarray, cols: np.ndarray, axis: int) -> np.ndarray:

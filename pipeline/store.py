@@ -219,6 +219,7 @@ def write_stage(
     tables: Mapping[str, pd.DataFrame | StreamedTable],
     attrs: Mapping[str, Any] | None = None,
     config_toml: str | None = None,
+    late_attrs: Callable[[], Mapping[str, Any]] | None = None,
 ) -> None:
     """Write one stage's tables into a run file, atomically.
 
@@ -235,6 +236,9 @@ def write_stage(
         Root attributes to set (scalars, strings or 1-D arrays).
     config_toml
         The stage's full configuration as TOML text, kept as the root attribute ``config_<stage>``.
+    late_attrs
+        Called after the tables are written, for root attributes that a streamed table's production settles (how
+        many frames it covered, say).
 
     Raises
     ------
@@ -276,6 +280,8 @@ def write_stage(
                 group = out.create_group(stage)
                 for name, frame in tables.items():
                     _write_table(group.create_group(name), frame)
+            for key, value in (late_attrs() if late_attrs else {}).items():
+                out.attrs[key] = value
         publish(temporary, path)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)

@@ -44,18 +44,18 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import pandas as pd
 
 from pipeline.cli import Command
 from pipeline.config import build, read_toml
-from pipeline.detect import DetectConfig, Locator
+from pipeline.detect import DetectConfig, make_locator
 from pipeline.errors import InputError
 from pipeline.link import Tracker
 from pipeline.metrics import MetricsConfig, Window, measure, voronoi_cells
+from pipeline.parallel import default_workers, ordered_map
 from pipeline.particle_model import build_templates, draw_sphere
-from pipeline.readers import open_movie
+from pipeline.readers import Selection, open_movie
 from synthetic.movie import MovieWriter
 from synthetic.render import Camera, look_for, render_movie
 from synthetic.scene import Scene, load_scene
@@ -187,25 +187,21 @@ def render_rate(truth: Any, scene: Scene, repeats: int, with_crlb: bool) -> floa
 
 
 def decode_rate(images: list[np.ndarray], fps: float, repeats: int) -> float:
-    """Median frames per second at which OpenCV decodes ``images`` from an uncompressed AVI."""
+    """Median frames per second at which grainpipe's reader decodes ``images`` from an uncompressed AVI."""
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "anchor.avi"
         with MovieWriter(path, images[0].shape, images[0].dtype, fps) as movie:
             for image in images:
                 movie.write(image)
-        rates = []
-        for _ in range(repeats):
-            capture = cv2.VideoCapture(str(path))
-            started = time.perf_counter()
-            count = 0
-            while True:
-                ok, _ = capture.read()
-                if not ok:
-                    break
-                count += 1
-            rates.append(count / (time.perf_counter() - started))
-            capture.release()
-    return statistics.median(rates)
+        return statistics.median(reader_rate(path) for _ in range(repeats))
+
+
+def reader_rate(path: Path) -> float:
+    """Frames per second at which grainpipe's reader decodes a movie (the anchor of the detection benchmark)."""
+    with open_movie(path) as movie:
+        started = time.perf_counter()
+        count = sum(1 for _ in movie)
+    return count / (time.perf_counter() - started)
 
 
 def bench_render(repeats: int, frames: int, config: str | None = None, overrides: Sequence[str] = ()) -> str:
@@ -526,62 +522,86 @@ def bench_movie(scene_overrides: Sequence[str], frames: int, folder: Path) -> tu
     return scene, truth, path
 
 
-def _locate_movie(path: Path, locate: Any) -> tuple[float, pd.DataFrame]:
-    """Seconds to decode and locate every frame of a movie, and the detections."""
-    tables = []
+def _locate_movie(path: Path, locate: Any, workers: int, frames: int) -> tuple[float, pd.DataFrame]:
+    """Seconds to decode and locate the first ``frames`` frames of a movie on ``workers`` threads, the way
+    ``grainpipe detect`` does, and the detections (``locate`` gives a table with x and y)."""
+
+    def job(item: tuple[int, np.ndarray]) -> pd.DataFrame:
+        index, frame = item
+        return locate(frame).assign(frame=index)
+
     started = time.perf_counter()
-    with open_movie(path) as movie:
-        for index, frame in movie:
-            table = locate(frame)
-            tables.append(table.assign(frame=index))
+    with open_movie(path, Selection(stop=frames)) as movie:
+        tables = list(ordered_map(job, movie, workers))
     return time.perf_counter() - started, pd.concat(tables, ignore_index=True)
 
 
 def bench_detect(repeats: int, frames: int) -> str:
-    """Run the detection benchmarks and return the report as Markdown tables."""
+    """Run the detection benchmarks and return the report as Markdown tables.
+
+    Every method decodes the movie with grainpipe's reader; grainpipe's methods run as ``grainpipe detect`` does,
+    on one thread per core (and on one thread, for the ratio per core), trackpy on one. The accurate method is
+    timed on an eighth of the frames (at least 2): it is some hundred times slower.
+    """
     try:
         import trackpy
     except ImportError:
         raise InputError("trackpy", "is needed as the benchmark's anchor: pip install -e '.[bench]'") from None
     trackpy.quiet()
     defaults = read_toml(SCENES.parent / "detect.toml")
+    cores = default_workers()
     lines = []
     with tempfile.TemporaryDirectory() as folder:
         for label, overrides in (("paper window, φ = 0.72", ("particles.phi=0.72",)), ("wide view", WIDE_VIEW)):
             scene, truth, path = bench_movie(overrides, frames, Path(folder))
             diameter = scene.diameter_px
             width, height = scene.camera.sensor_px
-            locator = Locator(build(DetectConfig, {**defaults, "diameter_px": diameter}, source="detect.toml"))
+
+            def locator(method: str, diameter: float = diameter) -> Any:
+                config = {**defaults, "diameter_px": diameter, "method": method}
+                return make_locator(build(DetectConfig, config, source="detect.toml")).locate
+
             size = int(np.ceil(diameter)) | 1
+            few = max(2, frames // 8)
             methods = {
-                "grainpipe (least squares, default)": locator.locate,
-                "trackpy.locate": lambda frame, size=size: trackpy.locate(
-                    frame, size, separation=int(0.8 * size), preprocess=True
-                )[["x", "y"]],
+                f"grainpipe fast (default), {cores} threads": (locator("fast"), cores, frames),
+                "grainpipe fast, 1 thread": (locator("fast"), 1, frames),
+                f"grainpipe accurate, {cores} threads": (locator("accurate"), cores, few),
+                "trackpy.locate, 1 process": (
+                    lambda frame, size=size: trackpy.locate(frame, size, separation=int(0.8 * size), preprocess=True)[
+                        ["x", "y"]
+                    ],
+                    1,
+                    frames,
+                ),
             }
-            decode = decode_rate([frame for _, frame in open_movie(path)], scene.camera.fps, repeats)
             spheres = truth.groupby("frame").size().mean()
             lines += [
                 f"## Detection, {label}: {width} × {height} px, {spheres:.0f} spheres recorded per frame "
-                f"(D = {diameter:.1f} px), {frames} frames, decoding a raw AVI included; median of {repeats}",
+                f"(D = {diameter:.1f} px), {frames} frames of an uncompressed 8-bit AVI, decoding included; "
+                f"median of {repeats}",
                 "",
                 "| method | frames/s | ratio to decode | ratio to trackpy | recall | precision "
                 r"| median \|error\| / CRLB (x, y) |",
                 "|---|---|---|---|---|---|---|",
-                f"| raw-AVI decode (anchor) | {decode:.0f} | 1.00 | | | | |",
             ]
-            rates, found = {}, {}
+            rates: dict[str, list[float]] = {"decode": []}
+            found = {}
             for _ in range(repeats):
-                for name, locate in methods.items():
-                    elapsed, table = _locate_movie(path, locate)
-                    rates.setdefault(name, []).append(frames / elapsed)
+                rates["decode"].append(reader_rate(path))
+                for name, (locate, workers, count) in methods.items():
+                    elapsed, table = _locate_movie(path, locate, workers, count)
+                    rates.setdefault(name, []).append(count / elapsed)
                     found[name] = table
-            trackpy_rate = statistics.median(rates["trackpy.locate"])
-            for name in methods:
+            decode = statistics.median(rates["decode"])
+            trackpy_rate = statistics.median(rates["trackpy.locate, 1 process"])
+            lines.append(f"| grainpipe's reader alone (anchor) | {decode:.0f} | 1.00 | | | | |")
+            for name, (_, _, count) in methods.items():
                 rate = statistics.median(rates[name])
-                result = figures(match(found[name], truth, diameter, (height, width)), diameter, (height, width))
+                shown = truth[truth.frame < truth.frame.min() + count]
+                result = figures(match(found[name], shown, diameter, (height, width)), diameter, (height, width))
                 lines.append(
-                    f"| {name} | {rate:.1f} | {rate / decode:.4f} | {rate / trackpy_rate:.2f} | "
+                    f"| {name} | {rate:.1f} | {rate / decode:.3f} | {rate / trackpy_rate:.1f} | "
                     f"{result['recall']:.5f} | {result['precision']:.5f} | {result['median_error_over_crlb_x']:.2f}, "
                     f"{result['median_error_over_crlb_y']:.2f} |"
                 )

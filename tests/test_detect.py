@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 
 from pipeline.cli import main
 from pipeline.config import build, read_toml
-from pipeline.detect import COLUMNS, DetectConfig, Locator, estimate_diameter
+from pipeline.detect import COLUMNS, DetectConfig, estimate_diameter, make_locator
 from pipeline.store import open_run
 from synthetic.render import Camera, FrameInput, frame_inputs
 from synthetic.simulate import simulate
@@ -34,9 +34,13 @@ def rendered():
     return scene, frames
 
 
-def test_finds_every_sphere_and_reaches_the_cramer_rao_bound(rendered):
+METHODS = ("fast", "accurate")
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_finds_every_sphere_and_reaches_the_cramer_rao_bound(rendered, method):
     scene, frames = rendered
-    locator = Locator(config(diameter_px=scene.diameter_px))
+    locator = make_locator(config(method=method, diameter_px=scene.diameter_px))
     d = scene.diameter_px
     ratios, found, inside_total = [], 0, 0
     for image, spheres, crlb_x, crlb_y in frames:
@@ -53,22 +57,24 @@ def test_finds_every_sphere_and_reaches_the_cramer_rao_bound(rendered):
         error_y = table.y.to_numpy()[match[hit]] - spheres.y[hit]
         ratios.append(np.column_stack([np.abs(error_x) / crlb_x[hit], np.abs(error_y) / crlb_y[hit]]))
     assert found == inside_total
-    # An efficient estimator has median |error| = 0.674 σ; the fit reaches about 0.9 σ_CRLB here.
-    assert np.all(np.median(np.concatenate(ratios), axis=0) < 1.2)
+    # An efficient estimator has median |error| = 0.674 σ; both fits reach about 0.8 σ_CRLB here.
+    assert np.all(np.median(np.concatenate(ratios), axis=0) < 1.2), method
 
 
-def test_uniform_and_empty_frames_give_no_detection():
-    locator = Locator(config(diameter_px=40.65))
+@pytest.mark.parametrize("method", METHODS)
+def test_uniform_and_empty_frames_give_no_detection(method):
+    locator = make_locator(config(method=method, diameter_px=40.65))
     assert len(locator.locate(np.full((64, 64), 37, dtype=np.uint8))) == 0
     assert len(locator.locate(np.zeros((64, 64), dtype=np.uint16))) == 0
 
 
-def test_a_sphere_beside_one_cut_by_the_frame_edge_is_fitted(rendered):
+@pytest.mark.parametrize("method", METHODS)
+def test_a_sphere_beside_one_cut_by_the_frame_edge_is_fitted(rendered, method):
     scene, _ = rendered
     camera = Camera(small_scene("effects.shot_noise=false", "effects.read_noise=false"))
     spheres = FrameInput(np.array([100.3, 8.0]), np.array([200.6, 300.0]), np.zeros(2), np.zeros(2))
     image = camera.digitize(camera.expected(spheres), 0)
-    table = Locator(config(diameter_px=scene.diameter_px)).locate(image)
+    table = make_locator(config(method=method, diameter_px=scene.diameter_px)).locate(image)
     assert np.isfinite(table.to_numpy()).all()
     centre = table[(table.x - 100.3).abs() < 1]
     assert len(centre) == 1 and abs(centre.x.iloc[0] - 100.3) < 0.05 and abs(centre.y.iloc[0] - 200.6) < 0.05
@@ -162,24 +168,26 @@ def _nearest(table, x, y):
         (("optics.particle_e=6000",), "saturated"),
     ],
 )
-def test_one_sphere_is_found_where_it_is_in_8_bit_16_bit_and_saturated_frames(rendered, overrides, label):
+@pytest.mark.parametrize("method", METHODS)
+def test_one_sphere_is_found_where_it_is_in_8_bit_16_bit_and_saturated_frames(rendered, overrides, label, method):
     scene, _ = rendered
     image = _render(_pairs([200.3], [150.7]), *overrides)
     if label.startswith("16"):
         assert image.dtype == np.uint16 and image.max() > 255
     if label == "saturated":
         assert (image == 255).sum() > 500  # the whole disk is clipped
-    table = Locator(config(diameter_px=scene.diameter_px)).locate(image)
+    table = make_locator(config(method=method, diameter_px=scene.diameter_px)).locate(image)
     assert len(table) == 1 and np.isfinite(table.to_numpy()).all(), label
     assert abs(table.x[0] - 200.3) < 0.02 and abs(table.y[0] - 150.7) < 0.02, (label, table)
 
 
+@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("separation_d", [1.0, 0.8])
-def test_two_spheres_at_d_and_overlapping_at_0_8_d_are_both_found(rendered, separation_d):
+def test_two_spheres_at_d_and_overlapping_at_0_8_d_are_both_found(rendered, separation_d, method):
     scene, _ = rendered
     d = scene.diameter_px
     xs, ys = [250.2, 250.2 + separation_d * d], [260.4, 260.4]
-    table = Locator(config(diameter_px=d)).locate(_render(_pairs(xs, ys)))
+    table = make_locator(config(method=method, diameter_px=d)).locate(_render(_pairs(xs, ys)))
     assert len(table) == 2 and np.isfinite(table.to_numpy()).all()
     for x, y in zip(xs, ys, strict=True):
         _, distance = _nearest(table, x, y)

@@ -1,0 +1,838 @@
+"""The fast detection method: each sphere's ideal-particle model fitted on its own edge, neighbours held fixed.
+
+The ideal particle I(r) = [1 − tanh((r − R)/w)]/2 (the model of the authors' lab, see :mod:`pipeline.detect`) carries
+all information about its centre in its edge: the Fisher information density ∝ (∂I/∂r)², 97.6 % of which lies within
+|r − R| < 2 px for w = 1.5 px. So each sphere is fitted on that annulus alone, a few hundred pixels instead of the
+whole frame, and all the work is in compiled loops over them:
+
+1. **Candidates** on the frame shrunk by an integer factor s = ⌊D/10⌋ (area averaging, so D/s ≈ 10 px): local maxima
+   of the shrunk frame smoothed with σ = ``smoothing_diameters`` · D/s, at least ``separation_diameters`` · D apart
+   and brighter than halfway-fraction ``threshold`` between the plate and sphere levels (the 5th and 99.5th
+   percentiles of the shrunk frame).
+2. **Start** by chords: along three rows through the candidate, the two crossings of the half level lie
+   symmetric about the centre's x (a chord's midpoint lies on the perpendicular through the centre whatever the row),
+   likewise along columns for y; where the frame's edge or a touching neighbour hides one crossing, or an
+   overlapping one moves it (the chord is not 2√(R² − d²) long), the crossing nearer the start and the known
+   half-length √(R² − d²) give the centre. Two rounds bring the start within ≈ 0.03 px.
+3. **Fit.** Pixels are modelled as μ = A − (A − B) T with T = Π_m (1 − α_m) the plate's transmittance through
+   every sphere m near the pixel (for the ideal disk, whose brightness is its opacity, this composite does not depend
+   on the order in which spheres are drawn), α the pixel-area average of I (the 2-D box of variance 1/12 px² per
+   axis, to second order: α = I + (I″ + I′/r)/24). Each Gauss–Newton step first maps T over the frame from all
+   current centres, then solves, for every sphere, the 4 × 4 normal equations of its centre, its peak A and its
+   local plate level B over its edge annulus, neighbours held at their current centres (block Jacobi; a local B
+   absorbs slow illumination gradients). Steps are clipped to 1 px. Opacity and its derivative are tabulated in r².
+4. **Uncertainty.** ``ep`` = √(σ̂² [(JᵀJ)⁻¹]_xx,yy averaged), σ̂² the residual variance over the annulus.
+
+Units: pixels, origin at the centre of pixel (0, 0), x to the right, y down; levels in the frame's digital numbers.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numba
+import numpy as np
+
+TABLE_STEP_PX2 = 0.25
+"""Spacing of the r² tables (px²): r changes by ≤ 0.007 px between entries at R ≈ 20 px."""
+FIT_HALF_WIDTH_PX = 2.0
+"""Half width of the annulus |r − R| each sphere is fitted on."""
+TRANSMITTANCE_REACH_PX = (4.0, 5.0)
+"""T is mapped over R − 4 ≤ r ≤ R + 5 (opacity 0.995 to 0.0013 for w = 1.5 px); inside, T = 0."""
+CHORD_TOLERANCE_RADII = 0.5
+"""A chord longer or shorter than the circle's by more than this many R runs into an overlapping neighbour (less:
+noise, a touching neighbour's glow, or a saturated sphere, whose half-level circle is wider than R)."""
+MISFIT_FACTOR = 2.0
+MISFIT_CONTRAST = 0.1
+"""A fit whose annulus residual exceeds :data:`MISFIT_FACTOR` times the frame's median, or :data:`MISFIT_CONTRAST`
+times its own contrast, is looked at for a hidden sphere."""
+NONE = -1.0e30
+"""Marks a crossing not found (NaN tests do not survive fastmath)."""
+
+
+def shrink_factor(diameter_px: float) -> int:
+    """The integer factor by which candidates are searched on a shrunk frame: D/s ≈ 10 px."""
+    return max(1, int(diameter_px // 10))
+
+
+def opacity_tables(radius_px: float, edge_width_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Tables in r² (from 0, step :data:`TABLE_STEP_PX2`, up to r = R + 6 px) of the transparency 1 − α of the
+    pixel-averaged ideal particle, 0 inside R − 4 px and 1 beyond R + 5 px (:data:`TRANSMITTANCE_REACH_PX`), and of
+    α′ / r."""
+    inner, outer = TRANSMITTANCE_REACH_PX
+    r2 = np.arange(0.0, (radius_px + outer + 1.0) ** 2 + 2 * TABLE_STEP_PX2, TABLE_STEP_PX2)
+    r = np.sqrt(np.maximum(r2, 1e-12))
+    scale = 2.0 / edge_width_px
+
+    def pixel_average(r: np.ndarray) -> np.ndarray:
+        # I = 1/(1 + e^u), u = 2 (r − R)/w: I′ = −(2/w) I (1 − I), I″ = (2/w)² I (1 − I)(1 − 2I).
+        ideal = 1.0 / (1.0 + np.exp(scale * (r - radius_px)))
+        first = -scale * ideal * (1.0 - ideal)
+        second = scale**2 * ideal * (1.0 - ideal) * (1.0 - 2.0 * ideal)
+        return ideal + (second + first / r) / 24.0
+
+    step = 1e-4
+    alpha = pixel_average(r)
+    slope = (pixel_average(r + step) - pixel_average(r - step)) / (2.0 * step)
+    transparency = np.where(r < radius_px - inner, 0.0, np.where(r > radius_px + outer, 1.0, 1.0 - alpha))
+    return transparency, slope / r
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True, inline="always")
+def _table(values, u):  # pragma: no cover - compiled
+    i = int(u)
+    return values[i] + (values[i + 1] - values[i]) * (u - i)
+
+
+@numba.njit(nogil=True, cache=True)
+def peaks(smooth, dilated, level, separation, factor):  # pragma: no cover - compiled
+    """Full-frame (x, y) of the local maxima of the shrunk, smoothed frame above ``level``, brightest first, none
+    closer than ``separation`` (shrunk px) to a brighter one, with a parabola's sub-pixel vertex."""
+    height, width = smooth.shape
+    count = 0
+    for y in range(height):
+        for x in range(width):
+            if smooth[y, x] >= dilated[y, x] and smooth[y, x] > level:
+                count += 1
+    values = np.empty(count)
+    xs = np.empty(count)
+    ys = np.empty(count)
+    k = 0
+    for y in range(height):
+        for x in range(width):
+            v = smooth[y, x]
+            if v >= dilated[y, x] and v > level:
+                values[k] = v
+                left = smooth[y, max(x - 1, 0)]
+                right = smooth[y, min(x + 1, width - 1)]
+                up = smooth[max(y - 1, 0), x]
+                down = smooth[min(y + 1, height - 1), x]
+                cx = left - 2.0 * v + right
+                cy = up - 2.0 * v + down
+                ox = min(max(0.5 * (left - right) / cx, -0.5), 0.5) if cx < 0 else 0.0
+                oy = min(max(0.5 * (up - down) / cy, -0.5), 0.5) if cy < 0 else 0.0
+                xs[k] = x + ox
+                ys[k] = y + oy
+                k += 1
+    order = np.argsort(-values, kind="mergesort")
+    keep = np.ones(count, dtype=np.bool_)
+    reach2 = separation * separation
+    for i in range(count):
+        a = order[i]
+        if not keep[a]:
+            continue
+        for j in range(i + 1, count):
+            b = order[j]
+            if keep[b] and (xs[a] - xs[b]) ** 2 + (ys[a] - ys[b]) ** 2 < reach2:
+                keep[b] = False
+    kept = order[keep[order]]
+    # Centre of shrunk pixel i is full-frame pixel (i + 1/2) s − 1/2.
+    return (xs[kept] + 0.5) * factor - 0.5, (ys[kept] + 0.5) * factor - 0.5
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True)
+def _crossing(image, start, line, step, half, reach, along_rows):  # pragma: no cover - compiled
+    """Where the profile along a row (``along_rows``) or column falls below ``half``, walking from ``start`` in
+    direction ``step``; NONE if it leaves the frame, starts below, or does not fall within ``reach`` pixels."""
+    length = image.shape[1] if along_rows else image.shape[0]
+    p = min(max(round(start), 0), length - 1)
+    before = 0.0
+    for k in range(reach):
+        if p < 0 or p >= length:
+            return NONE
+        v = (image[line, p] if along_rows else image[p, line]) - half
+        if v < 0.0:
+            if k == 0:
+                return NONE
+            return (p - step) + step * before / (before - v)
+        before = v
+        p += step
+    return NONE
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True)
+def chord_starts(image, xs, ys, half, radius, rounds):  # pragma: no cover - compiled
+    """Move each (x, y) to the centre given by the half-level crossings along rows and columns near it."""
+    height, width = image.shape
+    reach = int(2.0 * radius) + 4
+    offsets = (-0.15 * radius, 0.0, 0.15 * radius)
+    for m in range(xs.shape[0]):
+        for _ in range(rounds):
+            for axis in range(2):
+                along = xs[m] if axis == 0 else ys[m]
+                across = ys[m] if axis == 0 else xs[m]
+                lines = height if axis == 0 else width
+                total = 0.0
+                count = 0
+                for offset in offsets:
+                    line = round(across + offset)
+                    if line < 0 or line >= lines:
+                        continue
+                    d = line - across
+                    chord = math.sqrt(max(radius * radius - d * d, 0.0))
+                    forward = _crossing(image, along, line, 1, half, reach, axis == 0)
+                    backward = _crossing(image, along, line, -1, half, reach, axis == 0)
+                    if forward > NONE and backward > NONE:
+                        if abs(forward - backward - 2.0 * chord) < CHORD_TOLERANCE_RADII * radius:
+                            total += 0.5 * (forward + backward)
+                        elif abs(forward - chord - along) < abs(backward + chord - along):
+                            total += forward - chord  # the far crossing belongs to an overlapping neighbour
+                        else:
+                            total += backward + chord
+                        count += 1
+                    elif forward > NONE:
+                        total += forward - chord
+                        count += 1
+                    elif backward > NONE:
+                        total += backward + chord
+                        count += 1
+                if count:
+                    if axis == 0:
+                        xs[m] = total / count
+                    else:
+                        ys[m] = total / count
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True)
+def _solve4(m, v):  # pragma: no cover - compiled
+    """Solve the symmetric positive 4 × 4 system m x = v by Cholesky; also the diagonal of m⁻¹ for x and y.
+    Returns (ok, x, inverse_xx, inverse_yy)."""
+    lower = np.zeros((4, 4))
+    for i in range(4):
+        for j in range(i + 1):
+            s = m[i, j]
+            for k in range(j):
+                s -= lower[i, k] * lower[j, k]
+            if i == j:
+                if not s > 1e-12 * abs(m[i, i]) or not s > 0.0:
+                    return False, np.zeros(4), np.inf, np.inf
+                lower[i, i] = math.sqrt(s)
+            else:
+                lower[i, j] = s / lower[j, j]
+    z = np.zeros(4)
+    for i in range(4):
+        s = v[i]
+        for k in range(i):
+            s -= lower[i, k] * z[k]
+        z[i] = s / lower[i, i]
+    x = np.zeros(4)
+    for i in range(3, -1, -1):
+        s = z[i]
+        for k in range(i + 1, 4):
+            s -= lower[k, i] * x[k]
+        x[i] = s / lower[i, i]
+    # Diagonal of m⁻¹ = L⁻ᵀ L⁻¹: column j of L⁻¹ by forward substitution of the unit vector.
+    diagonal = np.zeros(2)
+    for j in range(2):
+        e = np.zeros(4)
+        for i in range(j, 4):
+            s = 1.0 if i == j else 0.0
+            for k in range(j, i):
+                s -= lower[i, k] * e[k]
+            e[i] = s / lower[i, i]
+        diagonal[j] = np.sum(e * e)
+    return True, x, diagonal[0], diagonal[1]
+
+
+@numba.njit(nogil=True, cache=True)
+def _neighbours(xs, ys, reach):  # pragma: no cover - compiled
+    """For each centre, the others within ``reach`` (a cell list), as (start, index) in CSR form."""
+    count = xs.shape[0]
+    x0 = xs.min()
+    y0 = ys.min()
+    columns = int((xs.max() - x0) / reach) + 1
+    rows = int((ys.max() - y0) / reach) + 1
+    cell = np.empty(count, dtype=np.int64)
+    for m in range(count):
+        cell[m] = int((ys[m] - y0) / reach) * columns + int((xs[m] - x0) / reach)
+    order = np.argsort(cell, kind="mergesort")
+    first = np.searchsorted(cell[order], np.arange(rows * columns + 1))
+    reach2 = reach * reach
+    starts = np.zeros(count + 1, dtype=np.int64)
+    found = np.empty(count * 16, dtype=np.int64)
+    total = 0
+    for m in range(count):
+        row = cell[m] // columns
+        column = cell[m] % columns
+        for r in range(max(row - 1, 0), min(row + 2, rows)):
+            for c in range(max(column - 1, 0), min(column + 2, columns)):
+                k = r * columns + c
+                for i in range(first[k], first[k + 1]):
+                    other = order[i]
+                    if other != m and (xs[other] - xs[m]) ** 2 + (ys[other] - ys[m]) ** 2 < reach2:
+                        if total == found.shape[0]:
+                            grown = np.empty(2 * total, dtype=np.int64)
+                            grown[:total] = found
+                            found = grown
+                        found[total] = other
+                        total += 1
+        starts[m + 1] = total
+    return starts, found[:total]
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True)
+def _normal_equations(dx, dy, value, others, pixels, peak, contrast, transparency, slope, scale, sums):
+    # pragma: no cover - compiled
+    """Fill ``sums`` with the normal equations of one sphere's annulus pixels (the first ``pixels`` of the buffers)
+    for its (x, y, A, B): JᵀJ's upper triangle, Jᵀr, Σr². One flat loop, so that it compiles to vector code."""
+    s00 = s01 = s02 = s03 = s11 = s12 = s13 = s22 = s23 = s33 = 0.0
+    v0 = v1 = v2 = v3 = squares = 0.0
+    for j in range(pixels):
+        u = (dx[j] * dx[j] + dy[j] * dy[j]) * scale
+        i = int(u)
+        f = u - i
+        o = others[j]
+        t = o * (transparency[i] + (transparency[i + 1] - transparency[i]) * f)
+        k = -contrast * o * (slope[i] + (slope[i + 1] - slope[i]) * f)
+        residual = value[j] - (peak - contrast * t)
+        jx = k * dx[j]
+        jy = k * dy[j]
+        ja = 1.0 - t
+        s00 += jx * jx
+        s01 += jx * jy
+        s02 += jx * ja
+        s03 += jx * t
+        s11 += jy * jy
+        s12 += jy * ja
+        s13 += jy * t
+        s22 += ja * ja
+        s23 += ja * t
+        s33 += t * t
+        v0 += jx * residual
+        v1 += jy * residual
+        v2 += ja * residual
+        v3 += t * residual
+        squares += residual * residual
+    sums[0] = s00
+    sums[1] = s01
+    sums[2] = s02
+    sums[3] = s03
+    sums[4] = s11
+    sums[5] = s12
+    sums[6] = s13
+    sums[7] = s22
+    sums[8] = s23
+    sums[9] = s33
+    sums[10] = v0
+    sums[11] = v1
+    sums[12] = v2
+    sums[13] = v3
+    sums[14] = squares
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True)
+def _shade(dx, dy, others, first, last, x_offset, y_offset, transparency, scale, end):  # pragma: no cover - compiled
+    """Multiply ``others`` of buffer pixels ``first`` … ``last`` − 1 by a neighbour's transparency; the neighbour sits
+    at (``x_offset``, ``y_offset``) from this sphere, the table is 1 from index ``end`` on."""
+    for j in range(first, last):
+        ex = dx[j] - x_offset
+        ey = dy[j] - y_offset
+        u = min((ex * ex + ey * ey) * scale, end)
+        i = int(u)
+        others[j] *= transparency[i] + (transparency[i + 1] - transparency[i]) * (u - i)
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True)
+def _lens_rows(x_offset, y_offset, here, there):  # pragma: no cover - compiled
+    """The y range (relative to this centre) of the intersection of the disc of radius ``here`` about this centre with
+    the disc of radius ``there`` about a neighbour at (``x_offset``, ``y_offset``); top > bottom if they miss.
+
+    The lens's extreme y are among the two points where the circles cross and the top and bottom of each disc that
+    lies inside the other."""
+    d = math.sqrt(x_offset * x_offset + y_offset * y_offset)
+    if d >= here + there:
+        return 1.0, -1.0
+    if d + here <= there:
+        return -here, here
+    if d + there <= here:
+        return y_offset - there, y_offset + there
+    along = (d * d + here * here - there * there) / (2.0 * d)
+    half = math.sqrt(max(here * here - along * along, 0.0))
+    ux = x_offset / d
+    uy = y_offset / d
+    top = min(along * uy - half * ux, along * uy + half * ux)
+    bottom = max(along * uy - half * ux, along * uy + half * ux)
+    if x_offset * x_offset + (here + y_offset) ** 2 < there * there:
+        top = -here
+    if x_offset * x_offset + (here - y_offset) ** 2 < there * there:
+        bottom = here
+    if x_offset * x_offset + (y_offset - there) ** 2 < here * here:
+        top = min(top, y_offset - there)
+    if x_offset * x_offset + (y_offset + there) ** 2 < here * here:
+        bottom = max(bottom, y_offset + there)
+    return top, bottom
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True)
+def _buffers(radius):  # pragma: no cover - compiled
+    """Work arrays for :func:`_gather`: pixel offsets, values, neighbours' transmittance, and row starts."""
+    lo = radius - FIT_HALF_WIDTH_PX
+    hi = radius + FIT_HALF_WIDTH_PX
+    rows = int(2 * hi) + 3
+    capacity = int(math.pi * ((hi + 1.5) ** 2 - max(lo - 1.5, 0.0) ** 2)) + 4 * rows
+    return (
+        np.empty(capacity),
+        np.empty(capacity),
+        np.empty(capacity),
+        np.empty(capacity),
+        np.empty(rows),
+        np.empty(rows + 1, dtype=np.int64),
+    )
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True)
+def _gather(image, m, xs, ys, starts, near, radius, transparency, stride, buffers):  # pragma: no cover - compiled
+    """Copy sphere ``m``'s annulus |r − R| ≤ 2 px (every ``stride``-th row) into ``buffers``, with the plate's
+    transmittance through its neighbours, Π (1 − α_n), multiplied in over the rows each neighbour can reach.
+    Returns the number of pixels."""
+    dx, dy, value, others, row_y, row_first = buffers
+    height, width = image.shape
+    outer = radius + TRANSMITTANCE_REACH_PX[1]
+    lo = radius - FIT_HALF_WIDTH_PX
+    hi = radius + FIT_HALF_WIDTH_PX
+    lo2 = lo * lo
+    hi2 = hi * hi
+    scale = 1.0 / TABLE_STEP_PX2
+    end = float(transparency.shape[0] - 2)
+    cx = xs[m]
+    cy = ys[m]
+    pixels = 0
+    row_count = 0
+    for y in range(max(0, math.ceil(cy - hi)), min(height - 1, math.floor(cy + hi)) + 1, stride):
+        yy = y - cy
+        half = math.sqrt(max(hi2 - yy * yy, 0.0))
+        x0 = max(0, math.ceil(cx - half))
+        x1 = min(width - 1, math.floor(cx + half))
+        if yy * yy < lo2:
+            core = math.sqrt(lo2 - yy * yy)
+            c0 = math.ceil(cx - core)
+            c1 = math.floor(cx + core)
+        else:
+            c0 = x1 + 1
+            c1 = x1
+        row_y[row_count] = yy
+        row_first[row_count] = pixels
+        row_count += 1
+        for segment in range(2):
+            first = x0 if segment == 0 else max(c1 + 1, x0)
+            last = min(c0 - 1, x1) if segment == 0 else x1
+            for x in range(first, last + 1):
+                dx[pixels] = x - cx
+                dy[pixels] = yy
+                value[pixels] = image[y, x]
+                others[pixels] = 1.0
+                pixels += 1
+    row_first[row_count] = pixels
+    for i in range(starts[m], starts[m + 1]):
+        n = near[i]
+        x_offset = xs[n] - cx
+        y_offset = ys[n] - cy
+        top, bottom = _lens_rows(x_offset, y_offset, hi, outer)
+        if top > bottom:
+            continue
+        k = 0
+        while k < row_count and row_y[k] < top:
+            k += 1
+        first = row_first[k]
+        while k < row_count and row_y[k] <= bottom:
+            k += 1
+        _shade(dx, dy, others, first, row_first[k], x_offset, y_offset, transparency, scale, end)
+    return pixels
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True)
+def fit_edges(image, xs, ys, peaks_, plates, transparency, slope, radius, steps, ep, noise):  # pragma: no cover
+    """``steps`` block-Jacobi Gauss–Newton steps of every sphere's (x, y, A, B) on its edge annulus, in place;
+    ``ep`` gets each centre's standard error (inf where the normal equations are singular), ``noise`` the RMS
+    residual of its annulus.
+
+    ``transparency`` and ``slope`` tabulate 1 − α and α′/r in r² (:func:`opacity_tables`); each step gathers every
+    sphere's annulus with its neighbours at their positions before the step (:func:`_gather`).
+    """
+    count = xs.shape[0]
+    hi = radius + FIT_HALF_WIDTH_PX
+    outer = radius + TRANSMITTANCE_REACH_PX[1]
+    scale = 1.0 / TABLE_STEP_PX2
+    buffers = _buffers(radius)
+    dx, dy, value, others = buffers[0], buffers[1], buffers[2], buffers[3]
+    normal = np.zeros((4, 4))
+    rhs = np.zeros(4)
+    sums = np.zeros(15)
+    old_x = np.empty(count)
+    old_y = np.empty(count)
+    for step_index in range(steps):
+        # All steps but the last use every third row: they need only bring the centres close.
+        stride = 3 if step_index < steps - 1 else 1
+        starts, near = _neighbours(xs, ys, hi + outer)
+        old_x[:] = xs
+        old_y[:] = ys
+        for m in range(count):
+            cx = old_x[m]
+            cy = old_y[m]
+            pixels = _gather(image, m, old_x, old_y, starts, near, radius, transparency, stride, buffers)
+            if pixels <= 8:
+                ep[m] = np.inf
+                continue
+            peak = peaks_[m]
+            plate = plates[m]
+            _normal_equations(dx, dy, value, others, pixels, peak, peak - plate, transparency, slope, scale, sums)
+            normal[0, 0] = sums[0]
+            normal[1, 0] = normal[0, 1] = sums[1]
+            normal[2, 0] = normal[0, 2] = sums[2]
+            normal[3, 0] = normal[0, 3] = sums[3]
+            normal[1, 1] = sums[4]
+            normal[2, 1] = normal[1, 2] = sums[5]
+            normal[3, 1] = normal[1, 3] = sums[6]
+            normal[2, 2] = sums[7]
+            normal[3, 2] = normal[2, 3] = sums[8]
+            normal[3, 3] = sums[9]
+            rhs[:] = sums[10:14]
+            ok, step, inverse_xx, inverse_yy = _solve4(normal, rhs)
+            if not ok:
+                ep[m] = np.inf
+                continue
+            xs[m] = cx + min(max(step[0], -1.0), 1.0)
+            ys[m] = cy + min(max(step[1], -1.0), 1.0)
+            peaks_[m] += step[2]
+            plates[m] += step[3]
+            noise[m] = math.sqrt(sums[14] / (pixels - 4))
+            ep[m] = noise[m] * math.sqrt(0.5 * (inverse_xx + inverse_yy))
+
+
+@numba.njit(nogil=True, cache=True)
+def moments(image, xs, ys, plates, radius):  # pragma: no cover - compiled
+    """Radius of gyration and eccentricity of the plate-subtracted brightness (clipped at 0) within ``radius``,
+    from every other row and column (descriptive columns: a quarter of the pixels gives them to < 1 %)."""
+    height, width = image.shape
+    count = xs.shape[0]
+    size = np.full(count, np.nan)
+    ecc = np.full(count, np.nan)
+    r2 = radius * radius
+    for m in range(count):
+        total = mxx = myy = mxy = 0.0
+        for y in range(max(0, math.ceil(ys[m] - radius)), min(height - 1, math.floor(ys[m] + radius)) + 1, 2):
+            dy = y - ys[m]
+            for x in range(max(0, math.ceil(xs[m] - radius)), min(width - 1, math.floor(xs[m] + radius)) + 1, 2):
+                dx = x - xs[m]
+                if dx * dx + dy * dy > r2:
+                    continue
+                w = max(image[y, x] - plates[m], 0.0)
+                total += w
+                mxx += w * dx * dx
+                myy += w * dy * dy
+                mxy += w * dx * dy
+        if total > 0.0:
+            mxx /= total
+            myy /= total
+            mxy /= total
+            size[m] = math.sqrt(mxx + myy)
+            if mxx + myy > 0.0:
+                ecc[m] = math.sqrt((mxx - myy) ** 2 + 4.0 * mxy * mxy) / (mxx + myy)
+    return size, ecc
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True)
+def border_caps(image, xs, ys, half, radius):  # pragma: no cover - compiled
+    """Centres of spheres beyond the frame's edge whose caps show on it and that no (x, y) accounts for.
+
+    Along each of the frame's four border lines, a run above ``half`` of half-length L is the chord of a circle of
+    radius R at depth √(R² − L²) from the line, inside or outside the frame; a run with no centre near either place is
+    a cap of a sphere outside. Runs reaching a corner or longer than a diameter (touching caps) are left out.
+    """
+    height, width = image.shape
+    found_x = []
+    found_y = []
+    tolerance2 = (0.5 * radius) ** 2
+    for side in range(4):
+        length = width if side < 2 else height
+        start = NONE
+        before = 0.0
+        for p in range(length):
+            if side == 0:
+                v = image[0, p] - half
+            elif side == 1:
+                v = image[height - 1, p] - half
+            elif side == 2:
+                v = image[p, 0] - half
+            else:
+                v = image[p, width - 1] - half
+            if v >= 0.0 and before < 0.0 and p > 0:
+                start = (p - 1) + before / (before - v)
+            elif v < 0.0 and before >= 0.0 and p > 0 and start > NONE:
+                end = (p - 1) + before / (before - v)
+                chord = 0.5 * (end - start)
+                if 0.0 < chord <= radius:
+                    middle = 0.5 * (start + end)
+                    depth = math.sqrt(radius * radius - chord * chord)
+                    for inward in (depth, -depth):
+                        if side == 0:
+                            cx, cy = middle, inward
+                        elif side == 1:
+                            cx, cy = middle, height - 1 - inward
+                        elif side == 2:
+                            cx, cy = inward, middle
+                        else:
+                            cx, cy = width - 1 - inward, middle
+                        known = False
+                        for m in range(xs.shape[0]):
+                            if (xs[m] - cx) ** 2 + (ys[m] - cy) ** 2 < tolerance2:
+                                known = True
+                                break
+                        if known:
+                            break
+                    else:
+                        found_x.append(cx)
+                        found_y.append(cy)
+                start = NONE
+            before = v
+    return np.array(found_x, dtype=np.float64), np.array(found_y, dtype=np.float64)
+
+
+def levels(image: np.ndarray) -> tuple[float, float]:
+    """Plate and sphere levels of a frame: its 5th and 99.5th percentiles (a histogram for integer pixels)."""
+    if image.dtype.kind == "u":
+        counts = np.bincount(image.ravel(), minlength=1)
+        cumulative = np.cumsum(counts)
+        low, high = np.searchsorted(cumulative, [0.05 * image.size, 0.995 * image.size], side="left")
+        return float(low), float(high)
+    low, high = np.percentile(image, [5.0, 99.5])
+    return float(low), float(high)
+
+
+def shrink(frame: np.ndarray, factor: int) -> np.ndarray:
+    """The frame averaged over ``factor`` × ``factor`` blocks (a partial block at the far edges is dropped)."""
+    if factor == 1:
+        return frame
+    height, width = frame.shape
+    source = frame if frame.dtype != np.float64 else frame.astype(np.float32)
+    return cv2.resize(source, (width // factor, height // factor), interpolation=cv2.INTER_AREA)
+
+
+def separation_kernel(radius_px: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1, 2 * radius_px + 1))
+
+
+@numba.njit(nogil=True, cache=True)
+def _converged(x, y, peak, plates, ep, start_x, start_y, radius):  # pragma: no cover - compiled
+    """Fits that are finite, not singular, brighter than their plate and within R/2 of their start."""
+    keep = np.empty(x.shape[0], dtype=np.bool_)
+    limit2 = (0.5 * radius) ** 2
+    for m in range(x.shape[0]):
+        finite = np.isfinite(x[m]) and np.isfinite(y[m]) and np.isfinite(ep[m]) and np.isfinite(peak[m])
+        keep[m] = finite and np.isfinite(plates[m]) and peak[m] > plates[m]
+        keep[m] = keep[m] and (x[m] - start_x[m]) ** 2 + (y[m] - start_y[m]) ** 2 < limit2
+    return keep
+
+
+@numba.njit(nogil=True, cache=True)
+def overlap_starts(image, x, y, peak, plates, noise, keep, radius, transparency):  # pragma: no cover - compiled
+    """Starts for spheres hidden in another's blob (overlapping projections, which give one candidate).
+
+    A fit whose annulus residual is large (:data:`MISFIT_FACTOR`, :data:`MISFIT_CONTRAST`) has unmodelled light:
+    the pixels of its annulus brighter than the model of it and its neighbours by half its contrast lie towards the
+    hidden sphere, whose start is put 0.9 D from the centre in their mean direction (projections overlap down to
+    ≈ 0.8 D), unless a known sphere lies within 0.7 D of it or it lies within R/2 of the frame's edge."""
+    kept = np.flatnonzero(keep)
+    found_x = []
+    found_y = []
+    if kept.shape[0] == 0:
+        return np.array(found_x, dtype=np.float64), np.array(found_y, dtype=np.float64)
+    typical = np.median(noise[kept])
+    height, width = image.shape
+    hi = radius + FIT_HALF_WIDTH_PX
+    outer = radius + TRANSMITTANCE_REACH_PX[1]
+    scale = 1.0 / TABLE_STEP_PX2
+    buffers = _buffers(radius)
+    dx, dy, value, others = buffers[0], buffers[1], buffers[2], buffers[3]
+    starts = np.zeros(1, dtype=np.int64)
+    near = np.zeros(0, dtype=np.int64)
+    for m in kept:
+        contrast = peak[m] - plates[m]
+        if not (noise[m] > MISFIT_FACTOR * typical or noise[m] > MISFIT_CONTRAST * contrast):
+            continue
+        if starts.shape[0] == 1:
+            starts, near = _neighbours(x, y, hi + outer)
+        pixels = _gather(image, m, x, y, starts, near, radius, transparency, 1, buffers)
+        sx = sy = 0.0
+        count = 0
+        for j in range(pixels):
+            u = (dx[j] * dx[j] + dy[j] * dy[j]) * scale
+            i = int(u)
+            own = transparency[i] + (transparency[i + 1] - transparency[i]) * (u - i)
+            if value[j] - (peak[m] - contrast * others[j] * own) > 0.5 * contrast:
+                sx += dx[j]
+                sy += dy[j]
+                count += 1
+        length = math.sqrt(sx * sx + sy * sy)
+        if count < 10 or length <= 0.0:
+            continue
+        cx = x[m] + 1.8 * radius * sx / length
+        cy = y[m] + 1.8 * radius * sy / length
+        margin = 0.5 * radius
+        if not (margin <= cx <= width - 1 - margin and margin <= cy <= height - 1 - margin):
+            continue  # most often light from beyond the frame's edge, a cap rather than a hidden sphere
+        # A hidden sphere lies at least ≈ 0.8 D from every other; a start near a known sphere is that sphere's light.
+        known = False
+        for n in range(x.shape[0]):
+            if n != m and (x[n] - cx) ** 2 + (y[n] - cy) ** 2 < (1.4 * radius) ** 2:
+                known = True
+                break
+        for n in range(len(found_x)):
+            if (found_x[n] - cx) ** 2 + (found_y[n] - cy) ** 2 < (1.4 * radius) ** 2:
+                known = True
+                break
+        if not known:
+            found_x.append(cx)
+            found_y.append(cy)
+    return np.array(found_x, dtype=np.float64), np.array(found_y, dtype=np.float64)
+
+
+@numba.njit(nogil=True, cache=True)
+def _middle(image, cx, cy, reach):  # pragma: no cover - compiled
+    """Mean of the pixels within ``reach`` of (cx, cy); −inf if none is in the frame."""
+    height, width = image.shape
+    total = 0.0
+    count = 0
+    for y in range(max(0, math.ceil(cy - reach)), min(height - 1, math.floor(cy + reach)) + 1):
+        for x in range(max(0, math.ceil(cx - reach)), min(width - 1, math.floor(cx + reach)) + 1):
+            if (x - cx) ** 2 + (y - cy) ** 2 <= reach * reach:
+                total += image[y, x]
+                count += 1
+    return total / count if count else -np.inf
+
+
+@numba.njit(nogil=True, cache=True)
+def refine(image, xs, ys, plate, top, radius, transparency, slope, steps, area):  # pragma: no cover - compiled
+    """From candidate centres to the table of one frame: chord starts, caps at the frame's edge, the edge fit, a
+    second fit with the spheres found hidden in another's blob (:func:`overlap_starts`) if any, and the rows
+    (x, y, mass, size, ecc, signal, ep) of the spheres that converged, all finite.
+
+    A fit is dropped if it is not finite, its normal equations were singular, its peak is not above its plate, or
+    it moved more than R/2 from its start; of two fits closer than R (two starts on one sphere), the one with the
+    larger ``ep`` is dropped."""
+    half = 0.5 * (plate + top)
+    chord_starts(image, xs, ys, half, radius, 2)
+    cap_x, cap_y = border_caps(image, xs, ys, half, radius)
+    count = xs.shape[0] + cap_x.shape[0]
+    if count == 0:
+        return np.zeros((0, 7))
+    x = np.concatenate((xs, cap_x))
+    y = np.concatenate((ys, cap_y))
+    start_x = x.copy()
+    start_y = y.copy()
+    peak = np.full(count, top)
+    plates = np.full(count, plate)
+    ep = np.full(count, np.inf)
+    noise = np.full(count, np.inf)
+    fit_edges(image, x, y, peak, plates, transparency, slope, radius, steps, ep, noise)
+    keep = _converged(x, y, peak, plates, ep, start_x, start_y, radius)
+    hidden_x, hidden_y = overlap_starts(image, x, y, peak, plates, noise, keep, radius, transparency)
+    if hidden_x.shape[0]:
+        chord_starts(image, hidden_x, hidden_y, half, radius, 2)
+        extra = hidden_x.shape[0]
+        x = np.concatenate((x, hidden_x))
+        y = np.concatenate((y, hidden_y))
+        start_x = np.concatenate((start_x, hidden_x))
+        start_y = np.concatenate((start_y, hidden_y))
+        peak = np.concatenate((peak, np.full(extra, top)))
+        plates = np.concatenate((plates, np.full(extra, plate)))
+        ep = np.full(count + extra, np.inf)
+        noise = np.full(count + extra, np.inf)
+        typical_noise = np.median(noise[np.flatnonzero(keep)])
+        typical_ep = np.median(ep[np.flatnonzero(keep)])
+        fit_edges(image, x, y, peak, plates, transparency, slope, radius, steps, ep, noise)
+        keep = _converged(x, y, peak, plates, ep, start_x, start_y, radius)
+        # A hidden sphere must fit about as well as the frame's others (its ep is larger, part of its edge being
+        # hidden); a start sent into a gap by light from elsewhere (a cap at the frame's edge, say) does not.
+        # Its middle must be bright, too: a fit that settles in a gap between spheres can match their edges.
+        for m in range(count, count + extra):
+            keep[m] = keep[m] and noise[m] <= MISFIT_FACTOR * typical_noise and ep[m] <= 3.0 * typical_ep
+            keep[m] = keep[m] and _middle(image, x[m], y[m], 0.5 * radius) > plates[m] + 0.75 * (peak[m] - plates[m])
+    kept = np.flatnonzero(keep)
+    if kept.shape[0] > 1:
+        starts, near = _neighbours(x[kept], y[kept], radius)
+        for a in range(kept.shape[0]):
+            for i in range(starts[a], starts[a + 1]):
+                b = near[i]
+                if keep[kept[a]] and keep[kept[b]]:
+                    loser = kept[b] if ep[kept[b]] >= ep[kept[a]] else kept[a]
+                    keep[loser] = False
+        kept = np.flatnonzero(keep)
+    size, ecc = moments(image, x[kept], y[kept], plates[kept], radius)
+    table = np.empty((kept.shape[0], 7))
+    rows = 0
+    for j in range(kept.shape[0]):
+        m = kept[j]
+        signal = peak[m] - plates[m]
+        row = (x[m], y[m], signal * area, size[j], ecc[j], signal, ep[m])
+        if np.isfinite(size[j]) and np.isfinite(ecc[j]):
+            for k in range(7):
+                table[rows, k] = row[k]
+            rows += 1
+    return table[:rows]
+
+
+class EdgeFitLocator:
+    """The fast method (module docstring) for frames of one movie: tables and kernels are built once.
+
+    Parameters
+    ----------
+    diameter_px, edge_width_px
+        D and w of the ideal particle, px.
+    smoothing_diameters, separation_diameters, threshold
+        Candidate search: Gaussian σ / D, closest allowed pair / D, fraction of the way from plate to sphere level.
+    steps
+        Gauss–Newton steps (the accuracy knob: 2 reach ≈ 1.2 × the Cramér–Rao bound on the paper window).
+    """
+
+    def __init__(
+        self,
+        diameter_px: float,
+        edge_width_px: float,
+        smoothing_diameters: float,
+        separation_diameters: float,
+        threshold: float,
+        steps: int,
+    ) -> None:
+        self.radius = 0.5 * diameter_px
+        self.edge_width = edge_width_px
+        self.factor = shrink_factor(diameter_px)
+        shrunk = diameter_px / self.factor
+        self.sigma = smoothing_diameters * shrunk
+        self.separation = separation_diameters * shrunk
+        self.kernel = separation_kernel(max(1, round(0.5 * self.separation)))
+        self.threshold = threshold
+        self.steps = steps
+        self.transparency, self.slope = opacity_tables(self.radius, edge_width_px)
+        # ∫ I 2πr dr = π R² + π³ w² / 12 (Sommerfeld's expansion of the tanh edge).
+        self.area = math.pi * self.radius**2 + math.pi**3 * edge_width_px**2 / 12.0
+
+    def locate_array(self, frame: np.ndarray) -> np.ndarray:
+        """Every sphere of one grey frame as rows (x, y, mass, size, ecc, signal, ep); all finite."""
+        image = frame if frame.dtype != np.float64 else frame.astype(np.float32)
+        small = shrink(image, self.factor)
+        plate, top = levels(small)
+        if not top > plate:
+            return np.zeros((0, 7))
+        smooth = cv2.GaussianBlur(small.astype(np.float32), (0, 0), self.sigma, borderType=cv2.BORDER_REFLECT)
+        level = plate + self.threshold * (top - plate)
+        xs, ys = peaks(smooth, cv2.dilate(smooth, self.kernel), level, self.separation, self.factor)
+        return refine(image, xs, ys, plate, top, self.radius, self.transparency, self.slope, self.steps, self.area)
+
+
+__all__ = [
+    "EdgeFitLocator",
+    "border_caps",
+    "chord_starts",
+    "fit_edges",
+    "levels",
+    "moments",
+    "opacity_tables",
+    "overlap_starts",
+    "peaks",
+    "refine",
+    "separation_kernel",
+    "shrink",
+    "shrink_factor",
+]

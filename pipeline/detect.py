@@ -53,7 +53,8 @@ class DetectConfig:
 
     ``method`` is ``fast`` or ``accurate`` (module docstring). ``diameter_px`` and ``edge_width_px`` describe the
     ideal particle fitted, [1 − tanh((r − D/2)/w)]/2 (``diameter_px`` 0: estimate D from the movie,
-    :func:`estimate_diameter`). The fast method takes ``fast_steps`` Gauss–Newton steps; the accurate one steps
+    :func:`estimate_diameter`). The fast method takes ``fast_steps`` Gauss–Newton steps, fitting each sphere's
+    apparent size too with ``fit_size`` (out-of-plane movies); the accurate one steps
     until no centre moves by more than ``tolerance_px``, or for at most ``iterations`` steps (the dense layer at
     φ = 0.80 needs about 20).
     """
@@ -66,6 +67,7 @@ class DetectConfig:
     separation_diameters: float = bounded(gt=0, le=1.5)
     threshold: float = bounded(gt=0, lt=1)
     fast_steps: int = bounded(ge=1, le=20)
+    fit_size: bool
     iterations: int = bounded(ge=1, le=100)
     tolerance_px: float = bounded(gt=0, le=0.5)
     supersample: int = bounded(ge=1, le=16)
@@ -372,6 +374,7 @@ class FastLocator:
             separation_diameters=config.separation_diameters,
             threshold=config.threshold,
             steps=config.fast_steps,
+            fit_size=config.fit_size,
         )
 
     def locate_array(self, frame: np.ndarray) -> np.ndarray:

@@ -43,6 +43,8 @@ TRANSMITTANCE_REACH_PX = (4.0, 5.0)
 CHORD_TOLERANCE_RADII = 0.5
 """A chord longer or shorter than the circle's by more than this many R runs into an overlapping neighbour (less:
 noise, a touching neighbour's glow, or a saturated sphere, whose half-level circle is wider than R)."""
+SIZE_RANGE = (1.0 / 1.1**2, 1.0 / 0.9**2)
+"""Bounds of q = (R / R_sphere)²: apparent radii within ±10 % of R."""
 MISFIT_FACTOR = 2.0
 MISFIT_CONTRAST = 0.1
 """A fit whose annulus residual exceeds :data:`MISFIT_FACTOR` times the frame's median, or :data:`MISFIT_CONTRAST`
@@ -117,15 +119,12 @@ def peaks(smooth, dilated, level, separation, factor):  # pragma: no cover - com
                 k += 1
     order = np.argsort(-values, kind="mergesort")
     keep = np.ones(count, dtype=np.bool_)
-    reach2 = separation * separation
-    for i in range(count):
-        a = order[i]
-        if not keep[a]:
-            continue
-        for j in range(i + 1, count):
-            b = order[j]
-            if keep[b] and (xs[a] - xs[b]) ** 2 + (ys[a] - ys[b]) ** 2 < reach2:
-                keep[b] = False
+    if count > 1:
+        starts, near = _neighbours(xs, ys, separation)
+        for a in order:
+            if keep[a]:
+                for i in range(starts[a], starts[a + 1]):
+                    keep[near[i]] = False
     kept = order[keep[order]]
     # Centre of shrunk pixel i is full-frame pixel (i + 1/2) s − 1/2.
     return (xs[kept] + 0.5) * factor - 0.5, (ys[kept] + 0.5) * factor - 0.5
@@ -195,38 +194,39 @@ def chord_starts(image, xs, ys, half, radius, rounds):  # pragma: no cover - com
 
 
 @numba.njit(nogil=True, cache=True, fastmath=True)
-def _solve4(m, v):  # pragma: no cover - compiled
-    """Solve the symmetric positive 4 × 4 system m x = v by Cholesky; also the diagonal of m⁻¹ for x and y.
-    Returns (ok, x, inverse_xx, inverse_yy)."""
-    lower = np.zeros((4, 4))
-    for i in range(4):
+def _solve(m, v):  # pragma: no cover - compiled
+    """Solve the symmetric positive system m x = v by Cholesky; also the diagonal of m⁻¹ for the first two unknowns
+    (x and y). Returns (ok, x, inverse_xx, inverse_yy)."""
+    n = v.shape[0]
+    lower = np.zeros((n, n))
+    for i in range(n):
         for j in range(i + 1):
             s = m[i, j]
             for k in range(j):
                 s -= lower[i, k] * lower[j, k]
             if i == j:
                 if not s > 1e-12 * abs(m[i, i]) or not s > 0.0:
-                    return False, np.zeros(4), np.inf, np.inf
+                    return False, np.zeros(n), np.inf, np.inf
                 lower[i, i] = math.sqrt(s)
             else:
                 lower[i, j] = s / lower[j, j]
-    z = np.zeros(4)
-    for i in range(4):
+    z = np.zeros(n)
+    for i in range(n):
         s = v[i]
         for k in range(i):
             s -= lower[i, k] * z[k]
         z[i] = s / lower[i, i]
-    x = np.zeros(4)
-    for i in range(3, -1, -1):
+    x = np.zeros(n)
+    for i in range(n - 1, -1, -1):
         s = z[i]
-        for k in range(i + 1, 4):
+        for k in range(i + 1, n):
             s -= lower[k, i] * x[k]
         x[i] = s / lower[i, i]
     # Diagonal of m⁻¹ = L⁻ᵀ L⁻¹: column j of L⁻¹ by forward substitution of the unit vector.
     diagonal = np.zeros(2)
     for j in range(2):
-        e = np.zeros(4)
-        for i in range(j, 4):
+        e = np.zeros(n)
+        for i in range(j, n):
             s = 1.0 if i == j else 0.0
             for k in range(j, i):
                 s -= lower[i, k] * e[k]
@@ -272,63 +272,82 @@ def _neighbours(xs, ys, reach):  # pragma: no cover - compiled
 
 
 @numba.njit(nogil=True, cache=True, fastmath=True)
-def _normal_equations(dx, dy, value, others, pixels, peak, contrast, transparency, slope, scale, sums):
+def _normal_equations(dx, dy, value, others, pixels, peak, contrast, size, transparency, slope, scale, sums):
     # pragma: no cover - compiled
     """Fill ``sums`` with the normal equations of one sphere's annulus pixels (the first ``pixels`` of the buffers)
-    for its (x, y, A, B): JᵀJ's upper triangle, Jᵀr, Σr². One flat loop, so that it compiles to vector code."""
-    s00 = s01 = s02 = s03 = s11 = s12 = s13 = s22 = s23 = s33 = 0.0
-    v0 = v1 = v2 = v3 = squares = 0.0
+    for its (x, y, A, B, q): JᵀJ's upper triangle row by row, then Jᵀr, then Σr². One flat loop, so that it compiles
+    to vector code.
+
+    The sphere's profile is the table's at ρ = √q r (q = (R/R_sphere)² = ``size``), so
+    ∂μ/∂x = −c T_others q (α′/ρ)(ρ) (x − x_c) and ∂μ/∂q = c T_others (α′/ρ)(ρ) r² / 2, c = A − B."""
+    s00 = s01 = s02 = s03 = s04 = s11 = s12 = s13 = s14 = s22 = s23 = s24 = s33 = s34 = s44 = 0.0
+    v0 = v1 = v2 = v3 = v4 = squares = 0.0
     for j in range(pixels):
-        u = (dx[j] * dx[j] + dy[j] * dy[j]) * scale
+        r2 = dx[j] * dx[j] + dy[j] * dy[j]
+        u = r2 * size * scale
         i = int(u)
         f = u - i
         o = others[j]
         t = o * (transparency[i] + (transparency[i + 1] - transparency[i]) * f)
-        k = -contrast * o * (slope[i] + (slope[i + 1] - slope[i]) * f)
+        g = contrast * o * (slope[i] + (slope[i + 1] - slope[i]) * f)
         residual = value[j] - (peak - contrast * t)
-        jx = k * dx[j]
-        jy = k * dy[j]
+        jx = -g * size * dx[j]
+        jy = -g * size * dy[j]
         ja = 1.0 - t
+        jq = 0.5 * g * r2
         s00 += jx * jx
         s01 += jx * jy
         s02 += jx * ja
         s03 += jx * t
+        s04 += jx * jq
         s11 += jy * jy
         s12 += jy * ja
         s13 += jy * t
+        s14 += jy * jq
         s22 += ja * ja
         s23 += ja * t
+        s24 += ja * jq
         s33 += t * t
+        s34 += t * jq
+        s44 += jq * jq
         v0 += jx * residual
         v1 += jy * residual
         v2 += ja * residual
         v3 += t * residual
+        v4 += jq * residual
         squares += residual * residual
     sums[0] = s00
     sums[1] = s01
     sums[2] = s02
     sums[3] = s03
-    sums[4] = s11
-    sums[5] = s12
-    sums[6] = s13
-    sums[7] = s22
-    sums[8] = s23
-    sums[9] = s33
-    sums[10] = v0
-    sums[11] = v1
-    sums[12] = v2
-    sums[13] = v3
-    sums[14] = squares
+    sums[4] = s04
+    sums[5] = s11
+    sums[6] = s12
+    sums[7] = s13
+    sums[8] = s14
+    sums[9] = s22
+    sums[10] = s23
+    sums[11] = s24
+    sums[12] = s33
+    sums[13] = s34
+    sums[14] = s44
+    sums[15] = v0
+    sums[16] = v1
+    sums[17] = v2
+    sums[18] = v3
+    sums[19] = v4
+    sums[20] = squares
 
 
 @numba.njit(nogil=True, cache=True, fastmath=True)
-def _shade(dx, dy, others, first, last, x_offset, y_offset, transparency, scale, end):  # pragma: no cover - compiled
+def _shade(dx, dy, others, first, last, x_offset, y_offset, size, transparency, scale, end):  # pragma: no cover
     """Multiply ``others`` of buffer pixels ``first`` … ``last`` − 1 by a neighbour's transparency; the neighbour sits
-    at (``x_offset``, ``y_offset``) from this sphere, the table is 1 from index ``end`` on."""
+    at (``x_offset``, ``y_offset``) from this sphere with size parameter ``size``, the table is 1 from index ``end``
+    on."""
     for j in range(first, last):
         ex = dx[j] - x_offset
         ey = dy[j] - y_offset
-        u = min((ex * ex + ey * ey) * scale, end)
+        u = min((ex * ex + ey * ey) * size * scale, end)
         i = int(u)
         others[j] *= transparency[i] + (transparency[i + 1] - transparency[i]) * (u - i)
 
@@ -382,7 +401,7 @@ def _buffers(radius):  # pragma: no cover - compiled
 
 
 @numba.njit(nogil=True, cache=True, fastmath=True)
-def _gather(image, m, xs, ys, starts, near, radius, transparency, stride, buffers):  # pragma: no cover - compiled
+def _gather(image, m, xs, ys, sizes, starts, near, radius, transparency, stride, buffers):  # pragma: no cover
     """Copy sphere ``m``'s annulus |r − R| ≤ 2 px (every ``stride``-th row) into ``buffers``, with the plate's
     transmittance through its neighbours, Π (1 − α_n), multiplied in over the rows each neighbour can reach.
     Returns the number of pixels."""
@@ -437,15 +456,18 @@ def _gather(image, m, xs, ys, starts, near, radius, transparency, stride, buffer
         first = row_first[k]
         while k < row_count and row_y[k] <= bottom:
             k += 1
-        _shade(dx, dy, others, first, row_first[k], x_offset, y_offset, transparency, scale, end)
+        _shade(dx, dy, others, first, row_first[k], x_offset, y_offset, sizes[n], transparency, scale, end)
     return pixels
 
 
 @numba.njit(nogil=True, cache=True, fastmath=True)
-def fit_edges(image, xs, ys, peaks_, plates, transparency, slope, radius, steps, ep, noise):  # pragma: no cover
+def fit_edges(
+    image, xs, ys, peaks_, plates, sizes, fit_size, transparency, slope, radius, steps, ep, noise
+):  # pragma: no cover - compiled
     """``steps`` block-Jacobi Gauss–Newton steps of every sphere's (x, y, A, B) on its edge annulus, in place;
     ``ep`` gets each centre's standard error (inf where the normal equations are singular), ``noise`` the RMS
-    residual of its annulus.
+    residual of its annulus. With ``fit_size``, also q = (R / R_sphere)² (``sizes``), so that each sphere's
+    apparent radius may differ from R (out of the plane, the nearer spheres look larger; within ±10 %).
 
     ``transparency`` and ``slope`` tabulate 1 − α and α′/r in r² (:func:`opacity_tables`); each step gathers every
     sphere's annulus with its neighbours at their positions before the step (:func:`_gather`).
@@ -456,39 +478,40 @@ def fit_edges(image, xs, ys, peaks_, plates, transparency, slope, radius, steps,
     scale = 1.0 / TABLE_STEP_PX2
     buffers = _buffers(radius)
     dx, dy, value, others = buffers[0], buffers[1], buffers[2], buffers[3]
-    normal = np.zeros((4, 4))
-    rhs = np.zeros(4)
-    sums = np.zeros(15)
+    sums = np.zeros(21)
     old_x = np.empty(count)
     old_y = np.empty(count)
+    old_sizes = np.empty(count)
+    unknowns = 5 if fit_size else 4
+    normal = np.zeros((unknowns, unknowns))
+    rhs = np.zeros(unknowns)
     for step_index in range(steps):
         # All steps but the last use every third row: they need only bring the centres close.
         stride = 3 if step_index < steps - 1 else 1
         starts, near = _neighbours(xs, ys, hi + outer)
         old_x[:] = xs
         old_y[:] = ys
+        old_sizes[:] = sizes
         for m in range(count):
             cx = old_x[m]
             cy = old_y[m]
-            pixels = _gather(image, m, old_x, old_y, starts, near, radius, transparency, stride, buffers)
-            if pixels <= 8:
+            pixels = _gather(image, m, old_x, old_y, old_sizes, starts, near, radius, transparency, stride, buffers)
+            if pixels <= 10:
                 ep[m] = np.inf
                 continue
             peak = peaks_[m]
             plate = plates[m]
-            _normal_equations(dx, dy, value, others, pixels, peak, peak - plate, transparency, slope, scale, sums)
-            normal[0, 0] = sums[0]
-            normal[1, 0] = normal[0, 1] = sums[1]
-            normal[2, 0] = normal[0, 2] = sums[2]
-            normal[3, 0] = normal[0, 3] = sums[3]
-            normal[1, 1] = sums[4]
-            normal[2, 1] = normal[1, 2] = sums[5]
-            normal[3, 1] = normal[1, 3] = sums[6]
-            normal[2, 2] = sums[7]
-            normal[3, 2] = normal[2, 3] = sums[8]
-            normal[3, 3] = sums[9]
-            rhs[:] = sums[10:14]
-            ok, step, inverse_xx, inverse_yy = _solve4(normal, rhs)
+            _normal_equations(
+                dx, dy, value, others, pixels, peak, peak - plate, old_sizes[m], transparency, slope, scale, sums
+            )
+            k = 0
+            for i in range(5):
+                for j in range(i, 5):
+                    if j < unknowns:
+                        normal[i, j] = normal[j, i] = sums[k]
+                    k += 1
+            rhs[:] = sums[15 : 15 + unknowns]
+            ok, step, inverse_xx, inverse_yy = _solve(normal, rhs)
             if not ok:
                 ep[m] = np.inf
                 continue
@@ -496,7 +519,9 @@ def fit_edges(image, xs, ys, peaks_, plates, transparency, slope, radius, steps,
             ys[m] = cy + min(max(step[1], -1.0), 1.0)
             peaks_[m] += step[2]
             plates[m] += step[3]
-            noise[m] = math.sqrt(sums[14] / (pixels - 4))
+            if fit_size:
+                sizes[m] = min(max(old_sizes[m] + step[4], SIZE_RANGE[0]), SIZE_RANGE[1])
+            noise[m] = math.sqrt(sums[20] / (pixels - unknowns))
             ep[m] = noise[m] * math.sqrt(0.5 * (inverse_xx + inverse_yy))
 
 
@@ -626,7 +651,7 @@ def _converged(x, y, peak, plates, ep, start_x, start_y, radius):  # pragma: no 
 
 
 @numba.njit(nogil=True, cache=True)
-def overlap_starts(image, x, y, peak, plates, noise, keep, radius, transparency):  # pragma: no cover - compiled
+def overlap_starts(image, x, y, peak, plates, sizes, noise, keep, radius, transparency):  # pragma: no cover
     """Starts for spheres hidden in another's blob (overlapping projections, which give one candidate).
 
     A fit whose annulus residual is large (:data:`MISFIT_FACTOR`, :data:`MISFIT_CONTRAST`) has unmodelled light:
@@ -653,11 +678,11 @@ def overlap_starts(image, x, y, peak, plates, noise, keep, radius, transparency)
             continue
         if starts.shape[0] == 1:
             starts, near = _neighbours(x, y, hi + outer)
-        pixels = _gather(image, m, x, y, starts, near, radius, transparency, 1, buffers)
+        pixels = _gather(image, m, x, y, sizes, starts, near, radius, transparency, 1, buffers)
         sx = sy = 0.0
         count = 0
         for j in range(pixels):
-            u = (dx[j] * dx[j] + dy[j] * dy[j]) * scale
+            u = (dx[j] * dx[j] + dy[j] * dy[j]) * sizes[m] * scale
             i = int(u)
             own = transparency[i] + (transparency[i + 1] - transparency[i]) * (u - i)
             if value[j] - (peak[m] - contrast * others[j] * own) > 0.5 * contrast:
@@ -703,7 +728,7 @@ def _middle(image, cx, cy, reach):  # pragma: no cover - compiled
 
 
 @numba.njit(nogil=True, cache=True)
-def refine(image, xs, ys, plate, top, radius, transparency, slope, steps, area):  # pragma: no cover - compiled
+def refine(image, xs, ys, plate, top, radius, transparency, slope, steps, fit_size, area):  # pragma: no cover
     """From candidate centres to the table of one frame: chord starts, caps at the frame's edge, the edge fit, a
     second fit with the spheres found hidden in another's blob (:func:`overlap_starts`) if any, and the rows
     (x, y, mass, size, ecc, signal, ep) of the spheres that converged, all finite.
@@ -725,9 +750,10 @@ def refine(image, xs, ys, plate, top, radius, transparency, slope, steps, area):
     plates = np.full(count, plate)
     ep = np.full(count, np.inf)
     noise = np.full(count, np.inf)
-    fit_edges(image, x, y, peak, plates, transparency, slope, radius, steps, ep, noise)
+    sizes = np.ones(count)
+    fit_edges(image, x, y, peak, plates, sizes, fit_size, transparency, slope, radius, steps, ep, noise)
     keep = _converged(x, y, peak, plates, ep, start_x, start_y, radius)
-    hidden_x, hidden_y = overlap_starts(image, x, y, peak, plates, noise, keep, radius, transparency)
+    hidden_x, hidden_y = overlap_starts(image, x, y, peak, plates, sizes, noise, keep, radius, transparency)
     if hidden_x.shape[0]:
         chord_starts(image, hidden_x, hidden_y, half, radius, 2)
         extra = hidden_x.shape[0]
@@ -737,11 +763,12 @@ def refine(image, xs, ys, plate, top, radius, transparency, slope, steps, area):
         start_y = np.concatenate((start_y, hidden_y))
         peak = np.concatenate((peak, np.full(extra, top)))
         plates = np.concatenate((plates, np.full(extra, plate)))
-        ep = np.full(count + extra, np.inf)
-        noise = np.full(count + extra, np.inf)
         typical_noise = np.median(noise[np.flatnonzero(keep)])
         typical_ep = np.median(ep[np.flatnonzero(keep)])
-        fit_edges(image, x, y, peak, plates, transparency, slope, radius, steps, ep, noise)
+        sizes = np.concatenate((sizes, np.ones(extra)))
+        ep = np.full(count + extra, np.inf)
+        noise = np.full(count + extra, np.inf)
+        fit_edges(image, x, y, peak, plates, sizes, fit_size, transparency, slope, radius, steps, ep, noise)
         keep = _converged(x, y, peak, plates, ep, start_x, start_y, radius)
         # A hidden sphere must fit about as well as the frame's others (its ep is larger, part of its edge being
         # hidden); a start sent into a gap by light from elsewhere (a cap at the frame's edge, say) does not.
@@ -783,7 +810,9 @@ class EdgeFitLocator:
     smoothing_diameters, separation_diameters, threshold
         Candidate search: Gaussian σ / D, closest allowed pair / D, fraction of the way from plate to sphere level.
     steps
-        Gauss–Newton steps (the accuracy knob: 2 reach ≈ 1.2 × the Cramér–Rao bound on the paper window).
+        Gauss–Newton steps (the accuracy knob; 2 reach ≈ 0.8 × the Cramér–Rao bound on the paper window).
+    fit_size
+        Fit each sphere's apparent radius too (for layers whose spheres move out of the focal plane).
     """
 
     def __init__(
@@ -794,16 +823,19 @@ class EdgeFitLocator:
         separation_diameters: float,
         threshold: float,
         steps: int,
+        fit_size: bool,
     ) -> None:
         self.radius = 0.5 * diameter_px
         self.edge_width = edge_width_px
         self.factor = shrink_factor(diameter_px)
         shrunk = diameter_px / self.factor
+        self.shrunk_radius = 0.5 * shrunk
         self.sigma = smoothing_diameters * shrunk
         self.separation = separation_diameters * shrunk
         self.kernel = separation_kernel(max(1, round(0.5 * self.separation)))
         self.threshold = threshold
         self.steps = steps
+        self.fit_size = fit_size
         self.transparency, self.slope = opacity_tables(self.radius, edge_width_px)
         # ∫ I 2πr dr = π R² + π³ w² / 12 (Sommerfeld's expansion of the tanh edge).
         self.area = math.pi * self.radius**2 + math.pi**3 * edge_width_px**2 / 12.0
@@ -815,10 +847,14 @@ class EdgeFitLocator:
         plate, top = levels(small)
         if not top > plate:
             return np.zeros((0, 7))
-        smooth = cv2.GaussianBlur(small.astype(np.float32), (0, 0), self.sigma, borderType=cv2.BORDER_REFLECT)
         level = plate + self.threshold * (top - plate)
-        xs, ys = peaks(smooth, cv2.dilate(smooth, self.kernel), level, self.separation, self.factor)
-        return refine(image, xs, ys, plate, top, self.radius, self.transparency, self.slope, self.steps, self.area)
+        inside = (small > level).astype(np.uint8)
+        distance = cv2.distanceTransform(inside, cv2.DIST_L2, cv2.DIST_MASK_5)
+        dilated = cv2.dilate(distance, self.kernel)
+        xs, ys = peaks(distance, dilated, 0.25 * self.shrunk_radius, self.separation, self.factor)
+        return refine(
+            image, xs, ys, plate, top, self.radius, self.transparency, self.slope, self.steps, self.fit_size, self.area
+        )
 
 
 __all__ = [

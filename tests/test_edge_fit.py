@@ -1,0 +1,95 @@
+"""The fast method's own parts: its opacity tables, the per-sphere size for out-of-plane pairs, and the CLI's
+choice of method, threads and region."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+from pipeline.detect import make_locator
+from pipeline.edge_fit import TABLE_STEP_PX2, TRANSMITTANCE_REACH_PX, opacity_tables
+from synthetic.render import FrameInput
+from tests.conftest import small_scene
+from tests.test_detect import _render, config, movie  # noqa: F401 - the movie fixture is shared
+
+
+def test_the_opacity_table_is_the_ideal_particle_averaged_over_a_pixel():
+    radius, width = 20.3, 1.5
+    transparency, slope = opacity_tables(radius, width)
+    inner, outer = TRANSMITTANCE_REACH_PX
+    # The exact pixel average at a centre-to-pixel offset along x, by 64 × 64 samples of the ideal particle.
+    samples = (np.arange(64) + 0.5) / 64 - 0.5
+    for r in (radius - 3.0, radius - 1.0, radius, radius + 0.7, radius + 2.5):
+        u, v = np.meshgrid(r + samples, samples)
+        exact = np.mean(1.0 / (1.0 + np.exp(2.0 * (np.hypot(u, v) - radius) / width)))
+        index = r * r / TABLE_STEP_PX2
+        lower = int(index)
+        tabulated = transparency[lower] + (transparency[lower + 1] - transparency[lower]) * (index - lower)
+        assert abs((1.0 - tabulated) - exact) < 2e-4, r
+    r = np.sqrt(np.arange(len(transparency)) * TABLE_STEP_PX2)
+    assert np.all(transparency[r < radius - inner] == 0.0) and np.all(transparency[r > radius + outer] == 1.0)
+    assert np.all(slope[(r > radius - 3) & (r < radius + 3)] < 0)  # the profile falls through the edge
+
+
+def test_fitting_each_size_places_an_overlapping_pair_at_different_heights():
+    # Spheres at the bottom and the top of the gap look 1.4 % different in size; their projections overlap at 0.82 D.
+    d = small_scene().diameter_px
+    xs, ys = np.array([250.3, 250.3 + 0.82 * d]), np.array([260.7, 262.1])
+    image = _render(FrameInput(xs, ys, np.zeros(2), np.zeros(2), np.array([0.6, 1.3])), "effects.out_of_plane=true")
+    errors = {}
+    for fit_size in (False, True):
+        table = make_locator(config(method="fast", diameter_px=d, fit_size=fit_size)).locate(image)
+        assert len(table) == 2
+        found = table.sort_values("x")[["x", "y"]].to_numpy()
+        errors[fit_size] = np.abs(found - np.column_stack([xs, ys])).max()
+    assert errors[True] < 0.02 < 0.05 < errors[False], errors
+
+
+def test_detect_runs_the_chosen_method_on_the_chosen_threads(movie, tmp_path):  # noqa: F811
+    _, avi = movie
+    runs = {}
+    choices = {"fast1": ["--workers", "1"], "fast2": ["--workers", "2"], "accurate": ["--method", "accurate"]}
+    for name, extra in choices.items():
+        out = tmp_path / f"{name}.h5"
+        assert main(["detect", str(avi), "-o", str(out), "--frames", "0:3", "--quiet", *extra]) == 0
+        with h5py.File(out, "r") as run:
+            runs[name] = (run.attrs["detect_method"], {key: run["detections"][key][:] for key in ("frame", "x", "y")})
+    assert runs["fast1"][0] == "fast" and runs["accurate"][0] == "accurate"
+    for key in ("frame", "x", "y"):  # threads change nothing but the speed
+        assert np.array_equal(runs["fast1"][1][key], runs["fast2"][1][key])
+    # The two methods agree on the spheres at least D/2 inside the frame (they treat the frame's edge differently).
+    d = small_scene().diameter_px
+    inside = [
+        np.count_nonzero((t["x"] > d / 2) & (t["x"] < 511 - d / 2) & (t["y"] > d / 2) & (t["y"] < 511 - d / 2))
+        for t in (runs["fast1"][1], runs["accurate"][1])
+    ]
+    assert inside[0] == inside[1] > 0
+
+
+def test_a_region_keeps_positions_in_the_whole_frame(movie, tmp_path):  # noqa: F811
+    _, avi = movie
+    whole, part = tmp_path / "whole.h5", tmp_path / "part.h5"
+    assert main(["detect", str(avi), "-o", str(whole), "--frames", "0:1", "--quiet"]) == 0
+    assert main(["detect", str(avi), "-o", str(part), "--frames", "0:1", "--region", "100:400,50:450", "--quiet"]) == 0
+    with h5py.File(whole, "r") as a, h5py.File(part, "r") as b:
+        x, y = a["detections/x"][:], a["detections/y"][:]
+        px, py = b["detections/x"][:], b["detections/y"][:]
+        assert list(b.attrs["region_px"]) == [100, 400, 50, 450]
+    d = small_scene().diameter_px
+    # Centres lie in the region, or within D/2 of it for spheres its edge cuts.
+    assert np.all((px > 100 - d / 2) & (px < 400 + d / 2) & (py > 50 - d / 2) & (py < 450 + d / 2))
+    # Spheres well inside the region are found where the whole frame finds them.
+    deep = (x > 100 + d) & (x < 400 - d) & (y > 50 + d) & (y < 450 - d)
+    for cx, cy in zip(x[deep], y[deep], strict=True):
+        assert np.min(np.hypot(px - cx, py - cy)) < 0.05
+
+
+@pytest.mark.parametrize(("extra", "problem"), [(["--workers", "0"], "--workers"), (["--region", "5:5,0:9"], "empty")])
+def test_bad_threads_or_region_exit_2(movie, tmp_path, capsys, extra, problem):  # noqa: F811
+    _, avi = movie
+    out = tmp_path / "run.h5"
+    assert main(["detect", str(avi), "-o", str(out), "--quiet", *extra]) == 2
+    message = capsys.readouterr().err.strip().splitlines()
+    assert len(message) == 1 and problem in message[0] and not out.exists()

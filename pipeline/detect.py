@@ -370,7 +370,6 @@ class FastLocator:
         self.edges = EdgeFitLocator(
             diameter_px=config.diameter_px,
             edge_width_px=config.edge_width_px,
-            smoothing_diameters=config.smoothing_diameters,
             separation_diameters=config.separation_diameters,
             threshold=config.threshold,
             steps=config.fast_steps,

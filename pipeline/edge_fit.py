@@ -5,23 +5,28 @@ all information about its centre in its edge: the Fisher information density ∝
 |r − R| < 2 px for w = 1.5 px. So each sphere is fitted on that annulus alone, a few hundred pixels instead of the
 whole frame, and all the work is in compiled loops over them:
 
-1. **Candidates** on the frame shrunk by an integer factor s = ⌊D/10⌋ (area averaging, so D/s ≈ 10 px): local maxima
-   of the shrunk frame smoothed with σ = ``smoothing_diameters`` · D/s, at least ``separation_diameters`` · D apart
-   and brighter than halfway-fraction ``threshold`` between the plate and sphere levels (the 5th and 99.5th
-   percentiles of the shrunk frame).
+1. **Candidates** on the frame shrunk by an integer factor s = ⌊D/10⌋ (area averaging, so D/s ≈ 10 px) and
+   thresholded at the fraction ``threshold`` of the way from the plate to the sphere level (the 5th and 99.5th
+   percentiles of the shrunk frame): the local maxima of its distance transform, at least ``separation_diameters``
+   · D apart. Each disk's maximum is at its centre, also where it touches or overlaps another: two projections
+   0.8 D apart keep maxima of R, joined by a saddle of 0.6 R.
 2. **Start** by chords: along three rows through the candidate, the two crossings of the half level lie
    symmetric about the centre's x (a chord's midpoint lies on the perpendicular through the centre whatever the row),
    likewise along columns for y; where the frame's edge or a touching neighbour hides one crossing, or an
    overlapping one moves it (the chord is not 2√(R² − d²) long), the crossing nearer the start and the known
-   half-length √(R² − d²) give the centre. Two rounds bring the start within ≈ 0.03 px.
+   half-length √(R² − d²) give the centre. Two rounds bring the start within ≈ 0.03 px. Caps of spheres whose
+   centre lies beyond the frame's edge are added from the runs of bright pixels along the edge
+   (:func:`border_caps`).
 3. **Fit.** Pixels are modelled as μ = A − (A − B) T with T = Π_m (1 − α_m) the plate's transmittance through
    every sphere m near the pixel (for the ideal disk, whose brightness is its opacity, this composite does not depend
    on the order in which spheres are drawn), α the pixel-area average of I (the 2-D box of variance 1/12 px² per
-   axis, to second order: α = I + (I″ + I′/r)/24). Each Gauss–Newton step first maps T over the frame from all
-   current centres, then solves, for every sphere, the 4 × 4 normal equations of its centre, its peak A and its
-   local plate level B over its edge annulus, neighbours held at their current centres (block Jacobi; a local B
-   absorbs slow illumination gradients). Steps are clipped to 1 px. Opacity and its derivative are tabulated in r².
-4. **Uncertainty.** ``ep`` = √(σ̂² [(JᵀJ)⁻¹]_xx,yy averaged), σ̂² the residual variance over the annulus.
+   axis, to second order: α = I + (I″ + I′/r)/24), tabulated in r². Each Gauss–Newton step gathers every sphere's
+   annulus and its neighbours' transmittance over it at their centres before the step (block Jacobi), then solves
+   the normal equations of its centre, its peak A and its local plate level B (which absorbs slow illumination
+   gradients) — and, with ``fit_size``, of its apparent radius. Steps are clipped to 1 px.
+4. **Hidden spheres.** A sphere whose projection overlaps another's beyond what the candidates separate leaves light
+   the fit cannot explain; :func:`overlap_starts` turns it into a start, and the frame is fitted again with it.
+5. **Uncertainty.** ``ep`` = √(σ̂² [(JᵀJ)⁻¹]_xx,yy averaged), σ̂² the residual variance over the annulus.
 
 Units: pixels, origin at the centre of pixel (0, 0), x to the right, y down; levels in the frame's digital numbers.
 """
@@ -39,7 +44,7 @@ TABLE_STEP_PX2 = 0.25
 FIT_HALF_WIDTH_PX = 2.0
 """Half width of the annulus |r − R| each sphere is fitted on."""
 TRANSMITTANCE_REACH_PX = (4.0, 5.0)
-"""T is mapped over R − 4 ≤ r ≤ R + 5 (opacity 0.995 to 0.0013 for w = 1.5 px); inside, T = 0."""
+"""A sphere's opacity is taken as 1 inside R − 4 px and 0 beyond R + 5 px (0.995 and 0.0013 for w = 1.5 px)."""
 CHORD_TOLERANCE_RADII = 0.5
 """A chord longer or shorter than the circle's by more than this many R runs into an overlapping neighbour (less:
 noise, a touching neighbour's glow, or a saturated sphere, whose half-level circle is wider than R)."""
@@ -88,14 +93,15 @@ def _table(values, u):  # pragma: no cover - compiled
 
 
 @numba.njit(nogil=True, cache=True)
-def peaks(smooth, dilated, level, separation, factor):  # pragma: no cover - compiled
-    """Full-frame (x, y) of the local maxima of the shrunk, smoothed frame above ``level``, brightest first, none
-    closer than ``separation`` (shrunk px) to a brighter one, with a parabola's sub-pixel vertex."""
-    height, width = smooth.shape
+def peaks(field, dilated, level, separation, factor):  # pragma: no cover - compiled
+    """Full-frame (x, y) of the local maxima of a map of the shrunk frame above ``level`` (``dilated`` is the map's
+    running maximum over the separation disk), highest first, none closer than ``separation`` (shrunk px) to a
+    higher one, with a parabola's sub-pixel vertex."""
+    height, width = field.shape
     count = 0
     for y in range(height):
         for x in range(width):
-            if smooth[y, x] >= dilated[y, x] and smooth[y, x] > level:
+            if field[y, x] >= dilated[y, x] and field[y, x] > level:
                 count += 1
     values = np.empty(count)
     xs = np.empty(count)
@@ -103,13 +109,13 @@ def peaks(smooth, dilated, level, separation, factor):  # pragma: no cover - com
     k = 0
     for y in range(height):
         for x in range(width):
-            v = smooth[y, x]
+            v = field[y, x]
             if v >= dilated[y, x] and v > level:
                 values[k] = v
-                left = smooth[y, max(x - 1, 0)]
-                right = smooth[y, min(x + 1, width - 1)]
-                up = smooth[max(y - 1, 0), x]
-                down = smooth[min(y + 1, height - 1), x]
+                left = field[y, max(x - 1, 0)]
+                right = field[y, min(x + 1, width - 1)]
+                up = field[max(y - 1, 0), x]
+                down = field[min(y + 1, height - 1), x]
                 cx = left - 2.0 * v + right
                 cy = up - 2.0 * v + down
                 ox = min(max(0.5 * (left - right) / cx, -0.5), 0.5) if cx < 0 else 0.0
@@ -194,11 +200,11 @@ def chord_starts(image, xs, ys, half, radius, rounds):  # pragma: no cover - com
 
 
 @numba.njit(nogil=True, cache=True, fastmath=True)
-def _solve(m, v):  # pragma: no cover - compiled
-    """Solve the symmetric positive system m x = v by Cholesky; also the diagonal of m⁻¹ for the first two unknowns
-    (x and y). Returns (ok, x, inverse_xx, inverse_yy)."""
+def _solve(m, v, lower, x, column):  # pragma: no cover - compiled
+    """Solve the symmetric positive system m x = v by Cholesky into ``x``; also the diagonal of m⁻¹ for the first two
+    unknowns (x and y). ``lower`` (m's shape) and ``column`` (v's) are work space. Returns (ok, inverse_xx,
+    inverse_yy)."""
     n = v.shape[0]
-    lower = np.zeros((n, n))
     for i in range(n):
         for j in range(i + 1):
             s = m[i, j]
@@ -206,33 +212,35 @@ def _solve(m, v):  # pragma: no cover - compiled
                 s -= lower[i, k] * lower[j, k]
             if i == j:
                 if not s > 1e-12 * abs(m[i, i]) or not s > 0.0:
-                    return False, np.zeros(n), np.inf, np.inf
+                    return False, np.inf, np.inf
                 lower[i, i] = math.sqrt(s)
             else:
                 lower[i, j] = s / lower[j, j]
-    z = np.zeros(n)
-    for i in range(n):
+    for i in range(n):  # L z = v, z kept in x
         s = v[i]
         for k in range(i):
-            s -= lower[i, k] * z[k]
-        z[i] = s / lower[i, i]
-    x = np.zeros(n)
-    for i in range(n - 1, -1, -1):
-        s = z[i]
+            s -= lower[i, k] * x[k]
+        x[i] = s / lower[i, i]
+    for i in range(n - 1, -1, -1):  # Lᵀ x = z
+        s = x[i]
         for k in range(i + 1, n):
             s -= lower[k, i] * x[k]
         x[i] = s / lower[i, i]
-    # Diagonal of m⁻¹ = L⁻ᵀ L⁻¹: column j of L⁻¹ by forward substitution of the unit vector.
-    diagonal = np.zeros(2)
+    # Diagonal of m⁻¹ = L⁻ᵀ L⁻¹: the squared norm of column j of L⁻¹, by forward substitution of the unit vector.
+    inverse_xx = inverse_yy = 0.0
     for j in range(2):
-        e = np.zeros(n)
+        total = 0.0
         for i in range(j, n):
             s = 1.0 if i == j else 0.0
             for k in range(j, i):
-                s -= lower[i, k] * e[k]
-            e[i] = s / lower[i, i]
-        diagonal[j] = np.sum(e * e)
-    return True, x, diagonal[0], diagonal[1]
+                s -= lower[i, k] * column[k]
+            column[i] = s / lower[i, i]
+            total += column[i] * column[i]
+        if j == 0:
+            inverse_xx = total
+        else:
+            inverse_yy = total
+    return True, inverse_xx, inverse_yy
 
 
 @numba.njit(nogil=True, cache=True)
@@ -462,12 +470,13 @@ def _gather(image, m, xs, ys, sizes, starts, near, radius, transparency, stride,
 
 @numba.njit(nogil=True, cache=True, fastmath=True)
 def fit_edges(
-    image, xs, ys, peaks_, plates, sizes, fit_size, transparency, slope, radius, steps, ep, noise
+    image, xs, ys, peaks_, plates, sizes, fit_size, transparency, slope, radius, steps, active, ep, noise
 ):  # pragma: no cover - compiled
     """``steps`` block-Jacobi Gauss–Newton steps of every sphere's (x, y, A, B) on its edge annulus, in place;
     ``ep`` gets each centre's standard error (inf where the normal equations are singular), ``noise`` the RMS
     residual of its annulus. With ``fit_size``, also q = (R / R_sphere)² (``sizes``), so that each sphere's
-    apparent radius may differ from R (out of the plane, the nearer spheres look larger; within ±10 %).
+    apparent radius may differ from R (out of the plane, the nearer spheres look larger; within ±10 %). Only the
+    spheres marked ``active`` step; the others stay as they are and serve as neighbours.
 
     ``transparency`` and ``slope`` tabulate 1 − α and α′/r in r² (:func:`opacity_tables`); each step gathers every
     sphere's annulus with its neighbours at their positions before the step (:func:`_gather`).
@@ -485,6 +494,9 @@ def fit_edges(
     unknowns = 5 if fit_size else 4
     normal = np.zeros((unknowns, unknowns))
     rhs = np.zeros(unknowns)
+    lower = np.zeros((unknowns, unknowns))
+    step = np.zeros(unknowns)
+    column = np.zeros(unknowns)
     for step_index in range(steps):
         # All steps but the last use every third row: they need only bring the centres close.
         stride = 3 if step_index < steps - 1 else 1
@@ -493,6 +505,8 @@ def fit_edges(
         old_y[:] = ys
         old_sizes[:] = sizes
         for m in range(count):
+            if not active[m]:
+                continue
             cx = old_x[m]
             cy = old_y[m]
             pixels = _gather(image, m, old_x, old_y, old_sizes, starts, near, radius, transparency, stride, buffers)
@@ -511,7 +525,7 @@ def fit_edges(
                         normal[i, j] = normal[j, i] = sums[k]
                     k += 1
             rhs[:] = sums[15 : 15 + unknowns]
-            ok, step, inverse_xx, inverse_yy = _solve(normal, rhs)
+            ok, inverse_xx, inverse_yy = _solve(normal, rhs, lower, step, column)
             if not ok:
                 ep[m] = np.inf
                 continue
@@ -629,9 +643,10 @@ def shrink(frame: np.ndarray, factor: int) -> np.ndarray:
     """The frame averaged over ``factor`` × ``factor`` blocks (a partial block at the far edges is dropped)."""
     if factor == 1:
         return frame
-    height, width = frame.shape
-    source = frame if frame.dtype != np.float64 else frame.astype(np.float32)
-    return cv2.resize(source, (width // factor, height // factor), interpolation=cv2.INTER_AREA)
+    rows, columns = frame.shape[0] // factor, frame.shape[1] // factor
+    source = frame[: rows * factor, : columns * factor]
+    source = source if source.dtype != np.float64 else source.astype(np.float32)
+    return cv2.resize(source, (columns, rows), interpolation=cv2.INTER_AREA)
 
 
 def separation_kernel(radius_px: int) -> np.ndarray:
@@ -751,7 +766,8 @@ def refine(image, xs, ys, plate, top, radius, transparency, slope, steps, fit_si
     ep = np.full(count, np.inf)
     noise = np.full(count, np.inf)
     sizes = np.ones(count)
-    fit_edges(image, x, y, peak, plates, sizes, fit_size, transparency, slope, radius, steps, ep, noise)
+    everyone = np.ones(count, dtype=np.bool_)
+    fit_edges(image, x, y, peak, plates, sizes, fit_size, transparency, slope, radius, steps, everyone, ep, noise)
     keep = _converged(x, y, peak, plates, ep, start_x, start_y, radius)
     hidden_x, hidden_y = overlap_starts(image, x, y, peak, plates, sizes, noise, keep, radius, transparency)
     if hidden_x.shape[0]:
@@ -766,9 +782,17 @@ def refine(image, xs, ys, plate, top, radius, transparency, slope, steps, fit_si
         typical_noise = np.median(noise[np.flatnonzero(keep)])
         typical_ep = np.median(ep[np.flatnonzero(keep)])
         sizes = np.concatenate((sizes, np.ones(extra)))
-        ep = np.full(count + extra, np.inf)
-        noise = np.full(count + extra, np.inf)
-        fit_edges(image, x, y, peak, plates, sizes, fit_size, transparency, slope, radius, steps, ep, noise)
+        ep = np.concatenate((ep, np.full(extra, np.inf)))
+        noise = np.concatenate((noise, np.full(extra, np.inf)))
+        # Refit the hidden spheres and those whose annulus they reach; the others are settled.
+        near = np.zeros(count + extra, dtype=np.bool_)
+        reach2 = (2.0 * radius + FIT_HALF_WIDTH_PX + TRANSMITTANCE_REACH_PX[1]) ** 2
+        for m in range(count + extra):
+            for h in range(extra):
+                if (x[m] - hidden_x[h]) ** 2 + (y[m] - hidden_y[h]) ** 2 < reach2:
+                    near[m] = True
+                    break
+        fit_edges(image, x, y, peak, plates, sizes, fit_size, transparency, slope, radius, steps, near, ep, noise)
         keep = _converged(x, y, peak, plates, ep, start_x, start_y, radius)
         # A hidden sphere must fit about as well as the frame's others (its ep is larger, part of its edge being
         # hidden); a start sent into a gap by light from elsewhere (a cap at the frame's edge, say) does not.
@@ -807,8 +831,8 @@ class EdgeFitLocator:
     ----------
     diameter_px, edge_width_px
         D and w of the ideal particle, px.
-    smoothing_diameters, separation_diameters, threshold
-        Candidate search: Gaussian σ / D, closest allowed pair / D, fraction of the way from plate to sphere level.
+    separation_diameters, threshold
+        Candidate search: closest allowed pair / D, fraction of the way from plate to sphere level.
     steps
         Gauss–Newton steps (the accuracy knob; 2 reach ≈ 0.8 × the Cramér–Rao bound on the paper window).
     fit_size
@@ -819,7 +843,6 @@ class EdgeFitLocator:
         self,
         diameter_px: float,
         edge_width_px: float,
-        smoothing_diameters: float,
         separation_diameters: float,
         threshold: float,
         steps: int,
@@ -830,7 +853,6 @@ class EdgeFitLocator:
         self.factor = shrink_factor(diameter_px)
         shrunk = diameter_px / self.factor
         self.shrunk_radius = 0.5 * shrunk
-        self.sigma = smoothing_diameters * shrunk
         self.separation = separation_diameters * shrunk
         self.kernel = separation_kernel(max(1, round(0.5 * self.separation)))
         self.threshold = threshold
@@ -842,7 +864,7 @@ class EdgeFitLocator:
 
     def locate_array(self, frame: np.ndarray) -> np.ndarray:
         """Every sphere of one grey frame as rows (x, y, mass, size, ecc, signal, ep); all finite."""
-        image = frame if frame.dtype != np.float64 else frame.astype(np.float32)
+        image = frame
         small = shrink(image, self.factor)
         plate, top = levels(small)
         if not top > plate:

@@ -524,16 +524,19 @@ def bench_movie(scene_overrides: Sequence[str], frames: int, folder: Path) -> tu
 
 def _locate_movie(path: Path, locate: Any, workers: int, frames: int) -> tuple[float, pd.DataFrame]:
     """Seconds to decode and locate the first ``frames`` frames of a movie on ``workers`` threads, the way
-    ``grainpipe detect`` does, and the detections (``locate`` gives a table with x and y)."""
+    ``grainpipe detect`` does, and the detections. ``locate`` gives each frame's rows (x, y, …) as an array."""
 
-    def job(item: tuple[int, np.ndarray]) -> pd.DataFrame:
+    def job(item: tuple[int, np.ndarray]) -> tuple[int, np.ndarray]:
         index, frame = item
-        return locate(frame).assign(frame=index)
+        return index, locate(frame)
 
     started = time.perf_counter()
     with open_movie(path, Selection(stop=frames)) as movie:
-        tables = list(ordered_map(job, movie, workers))
-    return time.perf_counter() - started, pd.concat(tables, ignore_index=True)
+        found = list(ordered_map(job, movie, workers))
+    elapsed = time.perf_counter() - started
+    frame = np.concatenate([np.full(len(rows), index) for index, rows in found])
+    rows = np.concatenate([rows[:, :2] for _, rows in found])
+    return elapsed, pd.DataFrame({"frame": frame, "x": rows[:, 0], "y": rows[:, 1]})
 
 
 def bench_detect(repeats: int, frames: int) -> str:
@@ -559,7 +562,7 @@ def bench_detect(repeats: int, frames: int) -> str:
 
             def locator(method: str, diameter: float = diameter) -> Any:
                 config = {**defaults, "diameter_px": diameter, "method": method}
-                return make_locator(build(DetectConfig, config, source="detect.toml")).locate
+                return make_locator(build(DetectConfig, config, source="detect.toml")).locate_array
 
             size = int(np.ceil(diameter)) | 1
             few = max(2, frames // 8)
@@ -570,7 +573,7 @@ def bench_detect(repeats: int, frames: int) -> str:
                 "trackpy.locate, 1 process": (
                     lambda frame, size=size: trackpy.locate(frame, size, separation=int(0.8 * size), preprocess=True)[
                         ["x", "y"]
-                    ],
+                    ].to_numpy(),
                     1,
                     frames,
                 ),

@@ -15,7 +15,7 @@ import pandas as pd
 
 from pipeline.cli import Command, output_path
 from pipeline.config import build, merge, parse_overrides, read_toml, to_mapping, to_toml
-from pipeline.detect import COLUMNS, DetectConfig, estimate_diameter, make_locator
+from pipeline.detect import COLUMNS, DetectConfig, FlatFielded, estimate_diameter, estimate_illumination, make_locator
 from pipeline.errors import InputError
 from pipeline.link import LinkConfig, Tracker
 from pipeline.metrics import MetricsConfig, Window, measure
@@ -161,6 +161,15 @@ def _run_detect(args: argparse.Namespace) -> int:
                     file=sys.stderr,
                 )
         locator = make_locator(config)
+        light = _estimated_illumination(args.movie, movie.selection, locator) if config.flat_field else None
+        if light is not None:
+            locator = FlatFielded(locator, light)
+            if not args.quiet:
+                print(
+                    f"note: illumination {light.min():.3f}–{light.max():.3f} of its mean, fitted to the spheres of "
+                    f"frame {start}; frames are divided by it (--set flat_field=false to keep them)",
+                    file=sys.stderr,
+                )
         counts = {"frames": 0, "rows": 0}
         broken: list[MovieBroken] = []
 
@@ -198,6 +207,7 @@ def _run_detect(args: argparse.Namespace) -> int:
             "detect_method": config.method,
         }
         attrs["frame_px"] = [int(width), int(height)]
+        attrs["flat_field"] = light is not None
         if region:
             attrs["region_px"] = [*columns, *rows]
         if "fps" in movie.attrs:
@@ -226,6 +236,14 @@ def _detections_chunk(indices: list[np.ndarray], found: list[np.ndarray]) -> pd.
     chunk = pd.DataFrame(rows, columns=list(COLUMNS))
     chunk.insert(0, "frame", np.concatenate(indices) if indices else np.zeros(0, dtype=np.int64))
     return chunk
+
+
+def _estimated_illumination(path: str, selection: Selection, locator) -> np.ndarray | None:
+    """The illumination of the first selected frame and region (:func:`pipeline.detect.estimate_illumination`)."""
+    with open_movie(path, dataclasses.replace(selection, stop=selection.start + 1)) as first:
+        for _, frame in first:
+            return estimate_illumination(frame, locator)
+    return None
 
 
 def _estimated_diameter(path: str, selection: Selection, config: DetectConfig) -> float:

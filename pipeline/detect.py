@@ -39,6 +39,7 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import minimize_scalar
 from scipy.spatial import cKDTree
+from scipy.stats import f as f_distribution
 
 from pipeline.config import bounded
 from pipeline.edge_fit import EdgeFitLocator
@@ -56,7 +57,8 @@ class DetectConfig:
     :func:`estimate_diameter`). The fast method takes ``fast_steps`` Gauss–Newton steps, fitting each sphere's
     apparent size too with ``fit_size`` (out-of-plane movies); the accurate one steps
     until no centre moves by more than ``tolerance_px``, or for at most ``iterations`` steps (the dense layer at
-    φ = 0.80 needs about 20).
+    φ = 0.80 needs about 20). With ``flat_field``, frames are divided by the illumination estimated from the first
+    one (:func:`estimate_illumination`).
     """
 
     method: Literal["fast", "accurate"]
@@ -68,6 +70,7 @@ class DetectConfig:
     threshold: float = bounded(gt=0, lt=1)
     fast_steps: int = bounded(ge=1, le=20)
     fit_size: bool
+    flat_field: bool
     iterations: int = bounded(ge=1, le=100)
     tolerance_px: float = bounded(gt=0, le=0.5)
     supersample: int = bounded(ge=1, le=16)
@@ -388,6 +391,80 @@ class FastLocator:
 def make_locator(config: DetectConfig) -> FastLocator | JointFitLocator:
     """The locator of ``config.method``."""
     return FastLocator(config) if config.method == "fast" else JointFitLocator(config)
+
+
+ILLUMINATION_DEGREE = 3
+"""Degree of the polynomial in x and y fitted to the spheres' brightness: the product of a linear gradient and a
+quadratic vignetting is a cubic."""
+ILLUMINATION_MIN_SPHERES = 30
+ILLUMINATION_SIGNIFICANCE = 1e-3
+"""The chance, below which the polynomial's better fit than a constant is taken as uneven light (F test)."""
+
+
+def estimate_illumination(frame: np.ndarray, locator: FastLocator | JointFitLocator) -> np.ndarray | None:
+    """The frame's relative illumination L(x, y) (mean 1 over the frame), or None where it is uniform or cannot be
+    told.
+
+    Every sphere's fitted signal A − B is proportional to the light that falls on it; a cubic polynomial in x and y is
+    fitted to the signals of the spheres at least D/2 inside the frame by least squares, once more without those
+    3 standard deviations off, and kept if it fits them significantly better than a constant
+    (:data:`ILLUMINATION_SIGNIFICANCE`). Needs :data:`ILLUMINATION_MIN_SPHERES` spheres.
+    """
+    table = locator.locate_array(frame)
+    height, width = frame.shape
+    radius = 0.5 * locator.config.diameter_px
+    x, y, signal = table[:, 0], table[:, 1], table[:, 5]
+    inside = (x >= radius) & (x <= width - 1 - radius) & (y >= radius) & (y <= height - 1 - radius)
+    x, y, signal = x[inside], y[inside], signal[inside]
+    if len(x) < ILLUMINATION_MIN_SPHERES:
+        return None
+
+    def monomials(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        u, v = 2.0 * x / max(width - 1, 1) - 1.0, 2.0 * y / max(height - 1, 1) - 1.0
+        powers = [(i, j) for i in range(ILLUMINATION_DEGREE + 1) for j in range(ILLUMINATION_DEGREE + 1 - i)]
+        return np.stack([u**i * v**j for i, j in powers], axis=-1)
+
+    design = monomials(x, y)
+    keep = np.ones(len(x), dtype=bool)
+    for _ in range(2):
+        coefficients = np.linalg.lstsq(design[keep], signal[keep], rcond=None)[0]
+        residual = signal - design @ coefficients
+        keep = np.abs(residual) <= 3.0 * np.std(residual[keep])
+    # Uneven only if the polynomial explains the signals better than their mean does beyond chance (F test).
+    count, terms = int(keep.sum()), design.shape[1]
+    fitted = float(np.sum(residual[keep] ** 2))
+    flat = float(np.sum((signal[keep] - signal[keep].mean()) ** 2))
+    statistic = (flat - fitted) / (terms - 1) / (fitted / (count - terms)) if fitted > 0 else np.inf
+    if not f_distribution.sf(statistic, terms - 1, count - terms) < ILLUMINATION_SIGNIFICANCE:
+        return None
+    rows, columns = np.mgrid[0:height, 0:width]
+    light = monomials(columns.astype(float), rows.astype(float)) @ coefficients
+    light /= light.mean()
+    if not np.all(light > 0.05):
+        return None
+    return light.astype(np.float32)
+
+
+class FlatFielded:
+    """A locator that divides every frame by a relative illumination map before fitting it (the light falls on
+    plate and spheres alike, so the quotient is the evenly lit frame); ``signal`` and ``mass`` are then in the
+    units of the frame's mean light."""
+
+    def __init__(self, locator: FastLocator | JointFitLocator, light: np.ndarray) -> None:
+        self.locator = locator
+        self.config = locator.config
+        self.inverse = (1.0 / light).astype(np.float32)
+
+    def _flat(self, frame: np.ndarray) -> np.ndarray:
+        if frame.shape != self.inverse.shape:
+            raise ValueError(f"a frame of {frame.shape} against an illumination map of {self.inverse.shape}")
+        return cv2.multiply(frame, self.inverse, dtype=cv2.CV_32F)
+
+    def locate_array(self, frame: np.ndarray) -> np.ndarray:
+        return self.locator.locate_array(self._flat(frame))
+
+    def locate(self, frame: np.ndarray) -> pd.DataFrame:
+        return self.locator.locate(self._flat(frame))
 
 
 def _vertex(image: np.ndarray, rows: np.ndarray, cols: np.ndarray, axis: int) -> np.ndarray:

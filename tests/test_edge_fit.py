@@ -1,16 +1,18 @@
-"""The fast method's own parts: its opacity tables, the per-sphere size for out-of-plane pairs, and the CLI's
-choice of method, threads and region."""
+"""The fast method's own parts: its opacity tables, the per-sphere size for out-of-plane pairs, the flat field for
+uneven light, and the CLI's choice of method, threads and region."""
 
 from __future__ import annotations
 
 import h5py
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from pipeline.cli import main
-from pipeline.detect import make_locator
+from pipeline.detect import FlatFielded, estimate_illumination, make_locator
 from pipeline.edge_fit import TABLE_STEP_PX2, TRANSMITTANCE_REACH_PX, opacity_tables
-from synthetic.render import FrameInput
+from synthetic.render import Camera, FrameInput, frame_inputs
+from synthetic.simulate import simulate
 from tests.conftest import small_scene
 from tests.test_detect import _render, config, movie  # noqa: F401 - the movie fixture is shared
 
@@ -93,3 +95,34 @@ def test_bad_threads_or_region_exit_2(movie, tmp_path, capsys, extra, problem): 
     assert main(["detect", str(avi), "-o", str(out), "--quiet", *extra]) == 2
     message = capsys.readouterr().err.strip().splitlines()
     assert len(message) == 1 and problem in message[0] and not out.exists()
+
+
+def test_uneven_light_is_fitted_and_divided_out():
+    scene = small_scene("particles.phi=0.72", "run.frames=2", "effects.illumination=true")
+    camera = Camera(scene)
+    _, inputs = frame_inputs(simulate(scene).truth, scene)
+    spheres = inputs[1]
+    expected = camera.expected(spheres)
+    image = camera.digitize(expected, 1)
+    crlb_x, _ = camera.crlb(spheres, expected)
+    locator = make_locator(config(method="fast", diameter_px=scene.diameter_px))
+    light = estimate_illumination(camera.digitize(camera.expected(inputs[0]), 0), locator)
+    truth = camera.light / camera.light.mean()
+    assert light is not None and np.max(np.abs(light / truth - 1.0)) < 0.03  # 0.69–1.13 across the frame
+    d = scene.diameter_px
+    inside = (spheres.x > d / 2) & (spheres.x < 511 - d / 2) & (spheres.y > d / 2) & (spheres.y < 511 - d / 2)
+    medians = {}
+    for name, chosen in (("raw", locator), ("flat", FlatFielded(locator, light))):
+        table = chosen.locate(image)
+        distance, match = cKDTree(table[["x", "y"]].to_numpy()).query(np.column_stack([spheres.x, spheres.y]))
+        assert np.all(distance[inside] < 1.0)
+        errors = np.abs(table.x.to_numpy()[match] - spheres.x)[inside] / crlb_x[inside]
+        medians[name] = np.median(errors)
+    assert medians["flat"] < 1.2 < 3.0 < medians["raw"], medians
+    # Evenly lit frames are left alone.
+    assert (
+        estimate_illumination(
+            _render(FrameInput(np.array([200.0]), np.array([200.0]), np.zeros(1), np.zeros(1))), locator
+        )
+        is None
+    )

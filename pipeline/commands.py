@@ -9,6 +9,7 @@ import re
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -238,7 +239,7 @@ def _detections_chunk(indices: list[np.ndarray], found: list[np.ndarray]) -> pd.
     return chunk
 
 
-def _estimated_illumination(path: str, selection: Selection, locator) -> np.ndarray | None:
+def _estimated_illumination(path: str, selection: Selection, locator: Any) -> np.ndarray | None:
     """The illumination of the first selected frame and region (:func:`pipeline.detect.estimate_illumination`)."""
     with open_movie(path, dataclasses.replace(selection, stop=selection.start + 1)) as first:
         for _, frame in first:

@@ -419,12 +419,13 @@ def estimate_illumination(frame: np.ndarray, locator: FastLocator | JointFitLoca
     if len(x) < ILLUMINATION_MIN_SPHERES:
         return None
 
-    def monomials(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        u, v = 2.0 * x / max(width - 1, 1) - 1.0, 2.0 * y / max(height - 1, 1) - 1.0
-        powers = [(i, j) for i in range(ILLUMINATION_DEGREE + 1) for j in range(ILLUMINATION_DEGREE + 1 - i)]
-        return np.stack([u**i * v**j for i, j in powers], axis=-1)
+    powers = [(i, j) for i in range(ILLUMINATION_DEGREE + 1) for j in range(ILLUMINATION_DEGREE + 1 - i)]
 
-    design = monomials(x, y)
+    def scaled(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return 2.0 * x / max(width - 1, 1) - 1.0, 2.0 * y / max(height - 1, 1) - 1.0
+
+    u, v = scaled(x, y)
+    design = np.stack([u**i * v**j for i, j in powers], axis=-1)
     keep = np.ones(len(x), dtype=bool)
     for _ in range(2):
         coefficients = np.linalg.lstsq(design[keep], signal[keep], rcond=None)[0]
@@ -432,13 +433,17 @@ def estimate_illumination(frame: np.ndarray, locator: FastLocator | JointFitLoca
         keep = np.abs(residual) <= 3.0 * np.std(residual[keep])
     # Uneven only if the polynomial explains the signals better than their mean does beyond chance (F test).
     count, terms = int(keep.sum()), design.shape[1]
+    if count < ILLUMINATION_MIN_SPHERES:
+        return None
     fitted = float(np.sum(residual[keep] ** 2))
     flat = float(np.sum((signal[keep] - signal[keep].mean()) ** 2))
     statistic = (flat - fitted) / (terms - 1) / (fitted / (count - terms)) if fitted > 0 else np.inf
     if not f_distribution.sf(statistic, terms - 1, count - terms) < ILLUMINATION_SIGNIFICANCE:
         return None
-    rows, columns = np.mgrid[0:height, 0:width]
-    light = monomials(columns.astype(float), rows.astype(float)) @ coefficients
+    u, v = scaled(np.arange(width, dtype=float)[None, :], np.arange(height, dtype=float)[:, None])
+    light = np.zeros((height, width))
+    for (i, j), coefficient in zip(powers, coefficients, strict=True):
+        light += coefficient * (u**i * v**j)
     light /= light.mean()
     if not np.all(light > 0.05):
         return None

@@ -89,7 +89,9 @@ def _run_export(args: argparse.Namespace) -> int:
 
 
 def _add_detect_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("movie", metavar="MOVIE", help="movie file (.avi .mp4 .mov .tif .h5) or a folder of images")
+    parser.add_argument(
+        "movie", metavar="MOVIE", help="movie file (.avi .mp4 .mov .cine .tif .h5) or a folder of images"
+    )
     parser.add_argument("-o", "--output", required=True, metavar="RUN.h5", help="run file to write (or add to)")
     parser.add_argument(
         "--diameter-px", type=float, help="sphere diameter in pixels (default: the movie's, or estimated from it)"
@@ -103,8 +105,8 @@ def _add_detect_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--method",
         choices=("fast", "accurate"),
-        help="fast: each sphere fitted on its own edge (real time); accurate: the whole frame's model jointly "
-        "(default: the configuration's, fast)",
+        help="fast: each sphere fitted on its own edge (hundreds of frames/s); accurate: the whole frame's model "
+        "jointly (default: the configuration's, fast)",
     )
     parser.add_argument(
         "--workers",

@@ -4,7 +4,7 @@ Two methods fit the ideal particle (after the convolution-based least-squares me
 M. D. Shattuck, Levich Institute); ``method`` in :class:`DetectConfig` picks one, :func:`make_locator` builds it:
 
 * ``fast`` (the default, :mod:`pipeline.edge_fit`): every sphere fitted on its own edge annulus, neighbours held
-  fixed, two Gauss–Newton steps — real time for the camera.
+  fixed, two Gauss–Newton steps — hundreds of frames per second.
 * ``accurate`` (:class:`JointFitLocator`, below): every sphere refined against the model of the whole frame until no
   centre moves by ``tolerance_px``; it also serves the estimate of D.
 

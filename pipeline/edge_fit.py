@@ -542,7 +542,9 @@ def fit_edges(
 @numba.njit(nogil=True, cache=True)
 def moments(image, xs, ys, plates, radius):  # pragma: no cover - compiled
     """Radius of gyration and eccentricity of the plate-subtracted brightness (clipped at 0) within ``radius``,
-    from every other row and column (descriptive columns: a quarter of the pixels gives them to < 1 %)."""
+    from every other row and column: descriptive columns, which a quarter of the pixels gives closely enough (on the
+    paper window at φ = 0.72, the size within 0.5 % of all pixels' and the eccentricity, about 0.004 for these round
+    images, within 0.003)."""
     height, width = image.shape
     count = xs.shape[0]
     size = np.full(count, np.nan)
@@ -849,7 +851,6 @@ class EdgeFitLocator:
         fit_size: bool,
     ) -> None:
         self.radius = 0.5 * diameter_px
-        self.edge_width = edge_width_px
         self.factor = shrink_factor(diameter_px)
         shrunk = diameter_px / self.factor
         self.shrunk_radius = 0.5 * shrunk

@@ -166,7 +166,8 @@ def _run_render(args: argparse.Namespace) -> int:
 
 RENDER = Command(
     "render",
-    "render the movie of a simulated scene with only the effects it names; add the CRLB to its truth",
+    "render the movie of a simulated scene with only the effects it names; add the CRLB to its truth (the truth "
+    "file then records this camera and its effects, and a later render starts from them)",
     _add_render_arguments,
     _run_render,
 )

@@ -14,9 +14,9 @@ whole frame, and all the work is in compiled loops over them:
    symmetric about the centre's x (a chord's midpoint lies on the perpendicular through the centre whatever the row),
    likewise along columns for y; where the frame's edge or a touching neighbour hides one crossing, or an
    overlapping one moves it (the chord is not 2√(R² − d²) long), the crossing nearer the start and the known
-   half-length √(R² − d²) give the centre. Two rounds bring the start within ≈ 0.03 px. Caps of spheres whose
-   centre lies beyond the frame's edge are added from the runs of bright pixels along the edge
-   (:func:`border_caps`).
+   half-length √(R² − d²) give the centre. After two rounds the start lies a median 0.06 px from the centre
+   (paper window, φ = 0.72). Caps of spheres whose centre lies beyond the frame's edge are added from the runs of
+   bright pixels along the edge (:func:`border_caps`).
 3. **Fit.** Pixels are modelled as μ = A − (A − B) T with T = Π_m (1 − α_m) the plate's transmittance through
    every sphere m near the pixel (for the ideal disk, whose brightness is its opacity, this composite does not depend
    on the order in which spheres are drawn), α the pixel-area average of I (the 2-D box of variance 1/12 px² per
@@ -25,7 +25,8 @@ whole frame, and all the work is in compiled loops over them:
    the normal equations of its centre, its peak A and its local plate level B (which absorbs slow illumination
    gradients) — and, with ``fit_size``, of its apparent radius. Steps are clipped to 1 px.
 4. **Hidden spheres.** A sphere whose projection overlaps another's beyond what the candidates separate leaves light
-   the fit cannot explain; :func:`overlap_starts` turns it into a start, and the frame is fitted again with it.
+   the fit cannot explain; :func:`overlap_starts` turns it into a start, and it and the spheres it reaches are
+   fitted again.
 5. **Uncertainty.** ``ep`` = √(σ̂² [(JᵀJ)⁻¹]_xx,yy averaged), σ̂² the residual variance over the annulus.
 
 Units: pixels, origin at the centre of pixel (0, 0), x to the right, y down; levels in the frame's digital numbers.
@@ -64,11 +65,13 @@ def shrink_factor(diameter_px: float) -> int:
 
 
 def opacity_tables(radius_px: float, edge_width_px: float) -> tuple[np.ndarray, np.ndarray]:
-    """Tables in r² (from 0, step :data:`TABLE_STEP_PX2`, up to r = R + 6 px) of the transparency 1 − α of the
+    """Tables in r² (from 0, step :data:`TABLE_STEP_PX2`, up to r = R + 6 px or more) of the transparency 1 − α of the
     pixel-averaged ideal particle, 0 inside R − 4 px and 1 beyond R + 5 px (:data:`TRANSMITTANCE_REACH_PX`), and of
     α′ / r."""
     inner, outer = TRANSMITTANCE_REACH_PX
-    r2 = np.arange(0.0, (radius_px + outer + 1.0) ** 2 + 2 * TABLE_STEP_PX2, TABLE_STEP_PX2)
+    # Far enough for a neighbour's reach and for the annulus of a sphere fitted up to 10 % smaller (q ≤ 1/0.81).
+    r2_end = max((radius_px + outer + 1.0) ** 2, SIZE_RANGE[1] * (radius_px + FIT_HALF_WIDTH_PX + 1.0) ** 2)
+    r2 = np.arange(0.0, r2_end + 2 * TABLE_STEP_PX2, TABLE_STEP_PX2)
     r = np.sqrt(np.maximum(r2, 1e-12))
     scale = 2.0 / edge_width_px
 
@@ -84,12 +87,6 @@ def opacity_tables(radius_px: float, edge_width_px: float) -> tuple[np.ndarray, 
     slope = (pixel_average(r + step) - pixel_average(r - step)) / (2.0 * step)
     transparency = np.where(r < radius_px - inner, 0.0, np.where(r > radius_px + outer, 1.0, 1.0 - alpha))
     return transparency, slope / r
-
-
-@numba.njit(nogil=True, cache=True, fastmath=True, inline="always")
-def _table(values, u):  # pragma: no cover - compiled
-    i = int(u)
-    return values[i] + (values[i + 1] - values[i]) * (u - i)
 
 
 @numba.njit(nogil=True, cache=True)
@@ -199,7 +196,7 @@ def chord_starts(image, xs, ys, half, radius, rounds):  # pragma: no cover - com
                         ys[m] = total / count
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True)
+@numba.njit(nogil=True, cache=True)
 def _solve(m, v, lower, x, column):  # pragma: no cover - compiled
     """Solve the symmetric positive system m x = v by Cholesky into ``x``; also the diagonal of m⁻¹ for the first two
     unknowns (x and y). ``lower`` (m's shape) and ``column`` (v's) are work space. Returns (ok, inverse_xx,
@@ -391,7 +388,7 @@ def _lens_rows(x_offset, y_offset, here, there):  # pragma: no cover - compiled
     return top, bottom
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True)
+@numba.njit(nogil=True, cache=True)
 def _buffers(radius):  # pragma: no cover - compiled
     """Work arrays for :func:`_gather`: pixel offsets, values, neighbours' transmittance, and row starts."""
     lo = radius - FIT_HALF_WIDTH_PX
@@ -408,7 +405,7 @@ def _buffers(radius):  # pragma: no cover - compiled
     )
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True)
+@numba.njit(nogil=True, cache=True)
 def _gather(image, m, xs, ys, sizes, starts, near, radius, transparency, stride, buffers):  # pragma: no cover
     """Copy sphere ``m``'s annulus |r − R| ≤ 2 px (every ``stride``-th row) into ``buffers``, with the plate's
     transmittance through its neighbours, Π (1 − α_n), multiplied in over the rows each neighbour can reach.
@@ -468,7 +465,7 @@ def _gather(image, m, xs, ys, sizes, starts, near, radius, transparency, stride,
     return pixels
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True)
+@numba.njit(nogil=True, cache=True)
 def fit_edges(
     image, xs, ys, peaks_, plates, sizes, fit_size, transparency, slope, radius, steps, active, ep, noise
 ):  # pragma: no cover - compiled
@@ -526,6 +523,7 @@ def fit_edges(
                     k += 1
             rhs[:] = sums[15 : 15 + unknowns]
             ok, inverse_xx, inverse_yy = _solve(normal, rhs, lower, step, column)
+            ok = ok and np.all(np.isfinite(step)) and math.isfinite(inverse_xx + inverse_yy)
             if not ok:
                 ep[m] = np.inf
                 continue
@@ -689,12 +687,14 @@ def overlap_starts(image, x, y, peak, plates, sizes, noise, keep, radius, transp
     dx, dy, value, others = buffers[0], buffers[1], buffers[2], buffers[3]
     starts = np.zeros(1, dtype=np.int64)
     near = np.zeros(0, dtype=np.int64)
+    have_neighbours = False
     for m in kept:
         contrast = peak[m] - plates[m]
         if not (noise[m] > MISFIT_FACTOR * typical or noise[m] > MISFIT_CONTRAST * contrast):
             continue
-        if starts.shape[0] == 1:
+        if not have_neighbours:  # found once, for the first misfit of the frame
             starts, near = _neighbours(x, y, hi + outer)
+            have_neighbours = True
         pixels = _gather(image, m, x, y, sizes, starts, near, radius, transparency, 1, buffers)
         sx = sy = 0.0
         count = 0

@@ -544,7 +544,7 @@ def bench_detect(repeats: int, frames: int) -> str:
 
     Every method decodes the movie with grainpipe's reader; grainpipe's methods run as ``grainpipe detect`` does,
     on one thread per core (and on one thread, for the ratio per core), trackpy on one. The accurate method is
-    timed on an eighth of the frames (at least 2): it is some hundred times slower.
+    timed on an eighth of the frames (at least 2): it is tens of times slower.
     """
     try:
         import trackpy

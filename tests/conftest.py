@@ -42,3 +42,15 @@ def fluid_run() -> tuple[Scene, Simulation]:
     """The small cell at φ = 0.60, every sphere recorded for 0.2 s."""
     scene = small_scene("particles.phi=0.6", 'run.record="cell"', "run.frames=168")
     return scene, simulate(scene)
+
+
+@pytest.fixture(scope="session")
+def movie(tmp_path_factory) -> tuple[Path, Path]:
+    """A 6-frame truth of the small cell and its rendered AVI (no CRLB), shared by the detection tests."""
+    from pipeline.cli import main
+
+    folder = tmp_path_factory.mktemp("detect")
+    truth, avi = folder / "truth.h5", folder / "movie.avi"
+    simulate_truth(truth, 6)
+    assert main(["render", str(truth), "-o", str(avi), "--quiet", "--no-crlb"]) == 0
+    return truth, avi

@@ -15,7 +15,7 @@ from pipeline.detect import COLUMNS, DetectConfig, estimate_diameter, make_locat
 from pipeline.store import open_run
 from synthetic.render import Camera, FrameInput, frame_inputs
 from synthetic.simulate import simulate
-from tests.conftest import ROOT, simulate_truth, small_scene
+from tests.conftest import ROOT, small_scene
 
 
 def config(**changes) -> DetectConfig:
@@ -78,15 +78,6 @@ def test_a_sphere_beside_one_cut_by_the_frame_edge_is_fitted(rendered, method):
     assert np.isfinite(table.to_numpy()).all()
     centre = table[(table.x - 100.3).abs() < 1]
     assert len(centre) == 1 and abs(centre.x.iloc[0] - 100.3) < 0.05 and abs(centre.y.iloc[0] - 200.6) < 0.05
-
-
-@pytest.fixture(scope="module")
-def movie(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("detect")
-    truth, avi = folder / "truth.h5", folder / "movie.avi"
-    simulate_truth(truth, 6)
-    assert main(["render", str(truth), "-o", str(avi), "--quiet", "--no-crlb"]) == 0
-    return truth, avi
 
 
 def test_detect_adds_detections_beside_the_truth(movie, tmp_path):

@@ -14,7 +14,7 @@ from pipeline.edge_fit import TABLE_STEP_PX2, TRANSMITTANCE_REACH_PX, opacity_ta
 from synthetic.render import Camera, FrameInput, frame_inputs
 from synthetic.simulate import simulate
 from tests.conftest import small_scene
-from tests.test_detect import _render, config, movie  # noqa: F401 - the movie fixture is shared
+from tests.test_detect import _render, config
 
 
 def test_the_opacity_table_is_the_ideal_particle_averaged_over_a_pixel():
@@ -49,7 +49,7 @@ def test_fitting_each_size_places_an_overlapping_pair_at_different_heights():
     assert errors[True] < 0.02 < 0.05 < errors[False], errors
 
 
-def test_detect_runs_the_chosen_method_on_the_chosen_threads(movie, tmp_path):  # noqa: F811
+def test_detect_runs_the_chosen_method_on_the_chosen_threads(movie, tmp_path):
     _, avi = movie
     runs = {}
     choices = {"fast1": ["--workers", "1"], "fast2": ["--workers", "2"], "accurate": ["--method", "accurate"]}
@@ -70,7 +70,7 @@ def test_detect_runs_the_chosen_method_on_the_chosen_threads(movie, tmp_path):  
     assert inside[0] == inside[1] > 0
 
 
-def test_a_region_keeps_positions_in_the_whole_frame(movie, tmp_path):  # noqa: F811
+def test_a_region_keeps_positions_in_the_whole_frame(movie, tmp_path):
     _, avi = movie
     whole, part = tmp_path / "whole.h5", tmp_path / "part.h5"
     assert main(["detect", str(avi), "-o", str(whole), "--frames", "0:1", "--quiet"]) == 0
@@ -89,7 +89,7 @@ def test_a_region_keeps_positions_in_the_whole_frame(movie, tmp_path):  # noqa: 
 
 
 @pytest.mark.parametrize(("extra", "problem"), [(["--workers", "0"], "--workers"), (["--region", "5:5,0:9"], "empty")])
-def test_bad_threads_or_region_exit_2(movie, tmp_path, capsys, extra, problem):  # noqa: F811
+def test_bad_threads_or_region_exit_2(movie, tmp_path, capsys, extra, problem):
     _, avi = movie
     out = tmp_path / "run.h5"
     assert main(["detect", str(avi), "-o", str(out), "--quiet", *extra]) == 2

@@ -104,9 +104,11 @@ def _add_detect_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--method",
-        choices=("fast", "accurate"),
-        help="fast: each sphere fitted on its own edge (hundreds of frames/s); accurate: the whole frame's model "
-        "jointly (default: the configuration's, fast)",
+        choices=("fast", "accurate", "centroid", "radial-symmetry"),
+        help="fast: the ideal particle fitted on each sphere's edge (hundreds of frames/s); accurate: the whole "
+        "frame's model jointly; centroid, radial-symmetry: model-free centres of radially symmetric images (for "
+        "looks other than a bright disk, e.g. a specular sphere's highlight ring; give --diameter-px) "
+        "(default: the configuration's, fast)",
     )
     parser.add_argument(
         "--workers",

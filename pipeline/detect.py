@@ -1,12 +1,18 @@
-"""Detection and sub-pixel localization of spheres in one frame, by least-squares fitting of the particle model.
+"""Detection and sub-pixel localization of spheres in one frame.
 
-Two methods fit the ideal particle (after the convolution-based least-squares method of the authors' lab,
-M. D. Shattuck, Levich Institute); ``method`` in :class:`DetectConfig` picks one, :func:`make_locator` builds it:
+``method`` in :class:`DetectConfig` picks one of four methods, :func:`make_locator` builds it. Two fit the ideal
+particle (after the convolution-based least-squares method of the authors' lab, M. D. Shattuck, Levich Institute):
 
 * ``fast`` (the default, :mod:`pipeline.edge_fit`): every sphere fitted on its own edge annulus, neighbours held
   fixed, two Gauss–Newton steps — hundreds of frames per second.
 * ``accurate`` (:class:`JointFitLocator`, below): every sphere refined against the model of the whole frame until no
   centre moves by ``tolerance_px``; it also serves the estimate of D.
+
+Two assume only that a sphere's image is radially symmetric (:mod:`pipeline.symmetry`), for looks the ideal particle
+does not describe, such as a specular steel sphere's highlight ring:
+
+* ``centroid``: the iterative intensity centroid (Crocker & Grier 1996);
+* ``radial-symmetry``: the radial-symmetry centre (Parthasarathy 2012).
 
 The accurate method:
 
@@ -44,6 +50,7 @@ from scipy.stats import f as f_distribution
 from pipeline.config import bounded
 from pipeline.edge_fit import EdgeFitLocator
 from pipeline.particle_model import TAIL, Look, build_templates, composite, lerp, phase_of, row_spans, solid_spans
+from pipeline.symmetry import SymmetryLocator
 
 COLUMNS = ("x", "y", "mass", "size", "ecc", "signal", "ep")
 
@@ -52,7 +59,8 @@ COLUMNS = ("x", "y", "mass", "size", "ecc", "signal", "ep")
 class DetectConfig:
     """Detection parameters (defaults in ``configs/detect.toml``).
 
-    ``method`` is ``fast`` or ``accurate`` (module docstring). ``diameter_px`` and ``edge_width_px`` describe the
+    ``method`` is ``fast``, ``accurate``, ``centroid`` or ``radial-symmetry`` (module docstring; the last two use
+    only D, ``separation_diameters`` and ``threshold``). ``diameter_px`` and ``edge_width_px`` describe the
     ideal particle fitted, [1 − tanh((r − D/2)/w)]/2 (``diameter_px`` 0: estimate D from the movie,
     :func:`estimate_diameter`). The fast method takes ``fast_steps`` Gauss–Newton steps, fitting each sphere's
     apparent size too with ``fit_size`` (out-of-plane movies); the accurate one steps
@@ -61,7 +69,7 @@ class DetectConfig:
     one (:func:`estimate_illumination`).
     """
 
-    method: Literal["fast", "accurate"]
+    method: Literal["fast", "accurate", "centroid", "radial-symmetry"]
     diameter_px: float = bounded(ge=0)
     edge_width_px: float = bounded(gt=0)
     look: Literal["disk"]
@@ -388,9 +396,37 @@ class FastLocator:
         return pd.DataFrame(self.locate_array(frame), columns=list(COLUMNS))
 
 
-def make_locator(config: DetectConfig) -> FastLocator | JointFitLocator:
+class SymmetryMethodLocator:
+    """The model-free methods (:class:`pipeline.symmetry.SymmetryLocator`) behind the interface of
+    :class:`JointFitLocator`."""
+
+    def __init__(self, config: DetectConfig) -> None:
+        if not config.diameter_px > 4:
+            raise ValueError(f"a locator needs D in px, not {config.diameter_px} (see estimate_diameter)")
+        self.config = config
+        self.symmetry = SymmetryLocator(
+            config.method, config.diameter_px, config.separation_diameters, config.threshold
+        )
+
+    def locate_array(self, frame: np.ndarray) -> np.ndarray:
+        """Every sphere of one frame as rows in the order of :data:`COLUMNS`; all finite."""
+        return self.symmetry.locate_array(frame)
+
+    def locate(self, frame: np.ndarray) -> pd.DataFrame:
+        """Every sphere of one frame; a table with the columns of :data:`COLUMNS`."""
+        return pd.DataFrame(self.locate_array(frame), columns=list(COLUMNS))
+
+
+Locator = FastLocator | JointFitLocator | SymmetryMethodLocator
+
+
+def make_locator(config: DetectConfig) -> Locator:
     """The locator of ``config.method``."""
-    return FastLocator(config) if config.method == "fast" else JointFitLocator(config)
+    if config.method == "fast":
+        return FastLocator(config)
+    if config.method == "accurate":
+        return JointFitLocator(config)
+    return SymmetryMethodLocator(config)
 
 
 ILLUMINATION_DEGREE = 3
@@ -401,7 +437,7 @@ ILLUMINATION_SIGNIFICANCE = 1e-3
 """The chance, below which the polynomial's better fit than a constant is taken as uneven light (F test)."""
 
 
-def estimate_illumination(frame: np.ndarray, locator: FastLocator | JointFitLocator) -> np.ndarray | None:
+def estimate_illumination(frame: np.ndarray, locator: Locator) -> np.ndarray | None:
     """The frame's relative illumination L(x, y) (mean 1 over the frame), or None where it is uniform or cannot be
     told.
 
@@ -455,7 +491,7 @@ class FlatFielded:
     plate and spheres alike, so the quotient is the evenly lit frame); ``signal`` and ``mass`` are then in the
     units of the frame's mean light."""
 
-    def __init__(self, locator: FastLocator | JointFitLocator, light: np.ndarray) -> None:
+    def __init__(self, locator: Locator, light: np.ndarray) -> None:
         self.locator = locator
         self.config = locator.config
         self.inverse = (1.0 / light).astype(np.float32)

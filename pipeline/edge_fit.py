@@ -123,7 +123,7 @@ def peaks(field, dilated, level, separation, factor):  # pragma: no cover - comp
     order = np.argsort(-values, kind="mergesort")
     keep = np.ones(count, dtype=np.bool_)
     if count > 1:
-        starts, near = _neighbours(xs, ys, separation)
+        starts, near = neighbours(xs, ys, separation)
         for a in order:
             if keep[a]:
                 for i in range(starts[a], starts[a + 1]):
@@ -241,7 +241,7 @@ def _solve(m, v, lower, x, column):  # pragma: no cover - compiled
 
 
 @numba.njit(nogil=True, cache=True)
-def _neighbours(xs, ys, reach):  # pragma: no cover - compiled
+def neighbours(xs, ys, reach):  # pragma: no cover - compiled
     """For each centre, the others within ``reach`` (a cell list), as (start, index) in CSR form."""
     count = xs.shape[0]
     x0 = xs.min()
@@ -497,7 +497,7 @@ def fit_edges(
     for step_index in range(steps):
         # All steps but the last use every third row: they need only bring the centres close.
         stride = 3 if step_index < steps - 1 else 1
-        starts, near = _neighbours(xs, ys, hi + outer)
+        starts, near = neighbours(xs, ys, hi + outer)
         old_x[:] = xs
         old_y[:] = ys
         old_sizes[:] = sizes
@@ -693,7 +693,7 @@ def overlap_starts(image, x, y, peak, plates, sizes, noise, keep, radius, transp
         if not (noise[m] > MISFIT_FACTOR * typical or noise[m] > MISFIT_CONTRAST * contrast):
             continue
         if not have_neighbours:  # found once, for the first misfit of the frame
-            starts, near = _neighbours(x, y, hi + outer)
+            starts, near = neighbours(x, y, hi + outer)
             have_neighbours = True
         pixels = _gather(image, m, x, y, sizes, starts, near, radius, transparency, 1, buffers)
         sx = sy = 0.0
@@ -731,7 +731,7 @@ def overlap_starts(image, x, y, peak, plates, sizes, noise, keep, radius, transp
 
 
 @numba.njit(nogil=True, cache=True)
-def _middle(image, cx, cy, reach):  # pragma: no cover - compiled
+def disc_mean(image, cx, cy, reach):  # pragma: no cover - compiled
     """Mean of the pixels within ``reach`` of (cx, cy); −inf if none is in the frame."""
     height, width = image.shape
     total = 0.0
@@ -801,10 +801,10 @@ def refine(image, xs, ys, plate, top, radius, transparency, slope, steps, fit_si
         # Its middle must be bright, too: a fit that settles in a gap between spheres can match their edges.
         for m in range(count, count + extra):
             keep[m] = keep[m] and noise[m] <= MISFIT_FACTOR * typical_noise and ep[m] <= 3.0 * typical_ep
-            keep[m] = keep[m] and _middle(image, x[m], y[m], 0.5 * radius) > plates[m] + 0.75 * (peak[m] - plates[m])
+            keep[m] = keep[m] and disc_mean(image, x[m], y[m], 0.5 * radius) > plates[m] + 0.75 * (peak[m] - plates[m])
     kept = np.flatnonzero(keep)
     if kept.shape[0] > 1:
-        starts, near = _neighbours(x[kept], y[kept], radius)
+        starts, near = neighbours(x[kept], y[kept], radius)
         for a in range(kept.shape[0]):
             for i in range(starts[a], starts[a + 1]):
                 b = near[i]
@@ -863,20 +863,28 @@ class EdgeFitLocator:
         # ∫ I 2πr dr = π R² + π³ w² / 12 (Sommerfeld's expansion of the tanh edge).
         self.area = math.pi * self.radius**2 + math.pi**3 * edge_width_px**2 / 12.0
 
-    def locate_array(self, frame: np.ndarray) -> np.ndarray:
-        """Every sphere of one grey frame as rows (x, y, mass, size, ecc, signal, ep); all finite."""
-        image = frame
-        small = shrink(image, self.factor)
+    def candidates(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float] | None:
+        """Candidate centres (x, y) of one grey frame (module docstring, step 1) and its plate and sphere levels;
+        None for a uniform frame."""
+        small = shrink(frame, self.factor)
         plate, top = levels(small)
         if not top > plate:
-            return np.zeros((0, 7))
+            return None
         level = plate + self.threshold * (top - plate)
         inside = (small > level).astype(np.uint8)
         distance = cv2.distanceTransform(inside, cv2.DIST_L2, cv2.DIST_MASK_5)
         dilated = cv2.dilate(distance, self.kernel)
         xs, ys = peaks(distance, dilated, 0.25 * self.shrunk_radius, self.separation, self.factor)
+        return xs, ys, plate, top
+
+    def locate_array(self, frame: np.ndarray) -> np.ndarray:
+        """Every sphere of one grey frame as rows (x, y, mass, size, ecc, signal, ep); all finite."""
+        found = self.candidates(frame)
+        if found is None:
+            return np.zeros((0, 7))
+        xs, ys, plate, top = found
         return refine(
-            image, xs, ys, plate, top, self.radius, self.transparency, self.slope, self.steps, self.fit_size, self.area
+            frame, xs, ys, plate, top, self.radius, self.transparency, self.slope, self.steps, self.fit_size, self.area
         )
 
 
@@ -884,9 +892,11 @@ __all__ = [
     "EdgeFitLocator",
     "border_caps",
     "chord_starts",
+    "disc_mean",
     "fit_edges",
     "levels",
     "moments",
+    "neighbours",
     "opacity_tables",
     "overlap_starts",
     "peaks",

@@ -17,10 +17,10 @@ frames in a box padded to keep its periodic images apart — freud has no open w
 does less work than grainpipe does. It also reports how far freud's local ψ6 is from grainpipe's on the cells kept.
 
 ``grainpipe bench detect`` measures detection end to end on rendered movies with known truth — decoding a raw AVI and
-locating every sphere — for the paper window (512², φ = 0.72) and a wide 1024² view of a larger cell (≈ 5000 spheres of
-14 px): frames per second against the bare decode rate of the same file (the anchor) and against
-``trackpy.locate`` on the same frames (the ``bench`` extra), with each method's recall, precision and median
-|error| / CRLB.
+locating every sphere — for the paper window (512², φ = 0.72; the disk look and the specular one) and a wide 1024²
+view of a larger cell (≈ 5000 spheres of 14 px): frames per second against the bare decode rate of the same file
+(the anchor) and against ``trackpy.locate`` on the same frames (the ``bench`` extra), with each method's recall,
+precision and median |error| / CRLB.
 
 ``grainpipe bench simulate`` measures
 
@@ -515,7 +515,7 @@ def bench_movie(scene_overrides: Sequence[str], frames: int, folder: Path) -> tu
     truth = simulate(scene).truth
     images: list[np.ndarray] = []
     truth = render_movie(truth, scene, images.append)
-    path = folder / f"{scene.camera.sensor_px[0]}.avi"
+    path = folder / f"{scene.camera.sensor_px[0]}_{scene.camera.look}.avi"
     with MovieWriter(path, images[0].shape, images[0].dtype, scene.camera.fps) as movie:
         for image in images:
             movie.write(image)
@@ -543,8 +543,9 @@ def bench_detect(repeats: int, frames: int) -> str:
     """Run the detection benchmarks and return the report as Markdown tables.
 
     Every method decodes the movie with grainpipe's reader; grainpipe's methods run as ``grainpipe detect`` does,
-    on one thread per core (and on one thread, for the ratio per core), trackpy on one. The accurate method is
-    timed on an eighth of the frames (at least 2): it is tens of times slower.
+    on one thread per core (and on one thread, for the ratio per core), trackpy on one. The accurate, centroid and
+    radial-symmetry methods are timed on an eighth of the frames (at least 2): they are tens of times slower. The
+    paper window is measured with the default (disk) look and with the specular look.
     """
     try:
         import trackpy
@@ -555,7 +556,12 @@ def bench_detect(repeats: int, frames: int) -> str:
     cores = default_workers()
     lines = []
     with tempfile.TemporaryDirectory() as folder:
-        for label, overrides in (("paper window, φ = 0.72", ("particles.phi=0.72",)), ("wide view", WIDE_VIEW)):
+        movies = (
+            ("paper window, φ = 0.72", ("particles.phi=0.72",)),
+            ("paper window, φ = 0.72, specular look", ("particles.phi=0.72", "camera.look=specular")),
+            ("wide view", WIDE_VIEW),
+        )
+        for label, overrides in movies:
             scene, truth, path = bench_movie(overrides, frames, Path(folder))
             diameter = scene.diameter_px
             width, height = scene.camera.sensor_px
@@ -570,6 +576,8 @@ def bench_detect(repeats: int, frames: int) -> str:
                 f"grainpipe fast (default), {cores} threads": (locator("fast"), cores, frames),
                 "grainpipe fast, 1 thread": (locator("fast"), 1, frames),
                 f"grainpipe accurate, {cores} threads": (locator("accurate"), cores, few),
+                f"grainpipe centroid, {cores} threads": (locator("centroid"), cores, few),
+                f"grainpipe radial-symmetry, {cores} threads": (locator("radial-symmetry"), cores, few),
                 "trackpy.locate, 1 process": (
                     lambda frame, size=size: trackpy.locate(frame, size, separation=int(0.8 * size), preprocess=True)[
                         ["x", "y"]

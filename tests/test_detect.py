@@ -35,6 +35,9 @@ def rendered():
 
 
 METHODS = ("fast", "accurate")
+"""The model fits, held to the Cramér–Rao bound and to overlapping pairs."""
+ALL_METHODS = (*METHODS, "centroid", "radial-symmetry")
+"""Every method, held to the hard cases."""
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -61,14 +64,14 @@ def test_finds_every_sphere_and_reaches_the_cramer_rao_bound(rendered, method):
     assert np.all(np.median(np.concatenate(ratios), axis=0) < 1.2), method
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", ALL_METHODS)
 def test_uniform_and_empty_frames_give_no_detection(method):
     locator = make_locator(config(method=method, diameter_px=40.65))
     assert len(locator.locate(np.full((64, 64), 37, dtype=np.uint8))) == 0
     assert len(locator.locate(np.zeros((64, 64), dtype=np.uint16))) == 0
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", ALL_METHODS)
 def test_a_sphere_beside_one_cut_by_the_frame_edge_is_fitted(rendered, method):
     scene, _ = rendered
     camera = Camera(small_scene("effects.shot_noise=false", "effects.read_noise=false"))
@@ -159,7 +162,7 @@ def _nearest(table, x, y):
         (("optics.particle_e=6000",), "saturated"),
     ],
 )
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", ALL_METHODS)
 def test_one_sphere_is_found_where_it_is_in_8_bit_16_bit_and_saturated_frames(rendered, overrides, label, method):
     scene, _ = rendered
     image = _render(_pairs([200.3], [150.7]), *overrides)
@@ -172,8 +175,10 @@ def test_one_sphere_is_found_where_it_is_in_8_bit_16_bit_and_saturated_frames(re
     assert abs(table.x[0] - 200.3) < 0.02 and abs(table.y[0] - 150.7) < 0.02, (label, table)
 
 
-@pytest.mark.parametrize("method", METHODS)
-@pytest.mark.parametrize("separation_d", [1.0, 0.8])
+@pytest.mark.parametrize(
+    ("method", "separation_d"),
+    [(method, 1.0) for method in ALL_METHODS] + [(method, 0.8) for method in METHODS],
+)
 def test_two_spheres_at_d_and_overlapping_at_0_8_d_are_both_found(rendered, separation_d, method):
     scene, _ = rendered
     d = scene.diameter_px

@@ -1,0 +1,85 @@
+"""The model-free methods: the iterative centroid and the radial-symmetry centre, on the disk and specular looks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from pipeline.cli import main
+from pipeline.detect import COLUMNS, make_locator
+from pipeline.store import open_run
+from synthetic.render import Camera, FrameInput
+from tests.conftest import small_scene
+from tests.test_detect import config, rendered  # noqa: F401 - the shared rendered frames
+
+METHODS = ("centroid", "radial-symmetry")
+LOOKS = ("disk", "specular")
+
+
+def _one_sphere(look: str, *overrides: str):
+    camera = Camera(small_scene(f"camera.look={look}", *overrides))
+    spheres = FrameInput(np.array([200.3]), np.array([150.7]), np.zeros(1), np.zeros(1))
+    expected = camera.expected(spheres)
+    return camera, spheres, expected
+
+
+@pytest.mark.parametrize("look", LOOKS)
+@pytest.mark.parametrize("method", METHODS)
+def test_a_noise_free_sphere_is_found_where_it_is(look, method):
+    camera, _, expected = _one_sphere(look, "effects.shot_noise=false", "effects.read_noise=false")
+    table = make_locator(config(method=method, diameter_px=40.65)).locate(camera.digitize(expected, 0))
+    assert len(table) == 1 and list(table.columns) == list(COLUMNS)
+    assert abs(table.x[0] - 200.3) < 0.003 and abs(table.y[0] - 150.7) < 0.003, table
+
+
+@pytest.mark.parametrize("look", LOOKS)
+@pytest.mark.parametrize("method", METHODS)
+def test_ep_matches_the_scatter_over_noise_draws(look, method):
+    """ep, propagated from the pixel noise, against the standard deviation of 120 noisy frames of one sphere."""
+    camera, _, expected = _one_sphere(look)
+    locator = make_locator(config(method=method, diameter_px=40.65))
+    rows = np.array([locator.locate_array(camera.digitize(expected, index))[0] for index in range(120)])
+    scatter = np.sqrt(0.5 * (rows[:, 0].var() + rows[:, 1].var()))
+    assert 1 / 1.5 < rows[:, 6].mean() / scatter < 1.5, (rows[:, 6].mean(), scatter)
+
+
+@pytest.fixture(scope="module")
+def specular_frames(rendered):  # noqa: F811 - the fixture imported above
+    """The frames of ``rendered`` (φ = 0.72) drawn with the specular look, with their Cramér–Rao bounds."""
+    _, frames = rendered
+    camera = Camera(small_scene("particles.phi=0.72", "camera.look=specular"))
+    drawn = []
+    for index, (_, spheres, _, _) in enumerate(frames):
+        expected = camera.expected(spheres)
+        drawn.append((camera.digitize(expected, index), spheres, *camera.crlb(spheres, expected)))
+    return drawn
+
+
+def test_radial_symmetry_reaches_the_cramer_rao_bound_on_the_specular_look(specular_frames):
+    """Every sphere of the dense specular layer found, at a median 1.17 × the bound here (1.2 allowed)."""
+    locator = make_locator(config(method="radial-symmetry", diameter_px=40.65))
+    d, ratios, found, total = 40.65, [], 0, 0
+    for image, spheres, crlb_x, crlb_y in specular_frames:
+        table = locator.locate_array(image)
+        inside = (spheres.x >= d / 2) & (spheres.x <= 511 - d / 2) & (spheres.y >= d / 2) & (spheres.y <= 511 - d / 2)
+        truth = np.column_stack([spheres.x, spheres.y])
+        distance, match = cKDTree(table[:, :2]).query(truth, distance_upper_bound=d / 2)
+        hit = inside & np.isfinite(distance)
+        found, total = found + hit.sum(), total + inside.sum()
+        errors = np.abs(table[match[hit], :2] - truth[hit])
+        ratios.append(errors / np.column_stack([crlb_x, crlb_y])[hit])
+    assert found == total
+    median = np.median(np.concatenate(ratios), axis=0)
+    assert np.all(median < 1.2), median
+
+
+def test_detect_runs_a_model_free_method(movie, tmp_path):
+    _, avi = movie
+    out = tmp_path / "run.h5"
+    assert main(["detect", str(avi), "-o", str(out), "--frames", "0:2", "--method", "radial-symmetry", "--quiet"]) == 0
+    run = open_run(out)
+    assert run.attrs["detect_method"] == "radial-symmetry"
+    detections = run.table("detections")
+    assert sorted(detections.frame.unique()) == [0, 1] and np.isfinite(detections.to_numpy()).all()
+    assert detections.groupby("frame").size().between(100, 250).all()

@@ -16,7 +16,16 @@ import pandas as pd
 
 from pipeline.cli import Command, output_path
 from pipeline.config import build, merge, parse_overrides, read_toml, to_mapping, to_toml
-from pipeline.detect import COLUMNS, DetectConfig, FlatFielded, estimate_diameter, estimate_illumination, make_locator
+from pipeline.detect import (
+    COLUMNS,
+    DetectConfig,
+    FastLocator,
+    FlatFielded,
+    estimate_diameter,
+    estimate_illumination,
+    estimate_plate,
+    make_locator,
+)
 from pipeline.errors import InputError
 from pipeline.link import LinkConfig, Tracker
 from pipeline.metrics import MetricsConfig, Window, measure
@@ -175,6 +184,19 @@ def _run_detect(args: argparse.Namespace) -> int:
                     f"frame {start}; frames are divided by it (--set flat_field=false to keep them)",
                     file=sys.stderr,
                 )
+        plate = None
+        if config.plate_map and config.method == "fast":
+            plate, sampled = _estimated_plate(args.movie, movie.selection, len(movie), locator)
+            if plate is not None:
+                locator = FastLocator(config, plate)
+                locator = FlatFielded(locator, light) if light is not None else locator
+                if not args.quiet:
+                    print(
+                        f"note: the plate is textured (brightness {np.percentile(plate, 1):.3f}–"
+                        f"{np.percentile(plate, 99):.3f} of its median, 1st–99th percentile, seen between the spheres "
+                        f"of {sampled} frames); spheres are fitted against it (--set plate_map=false to ignore it)",
+                        file=sys.stderr,
+                    )
         counts = {"frames": 0, "rows": 0}
         broken: list[MovieBroken] = []
 
@@ -213,6 +235,7 @@ def _run_detect(args: argparse.Namespace) -> int:
         }
         attrs["frame_px"] = [int(width), int(height)]
         attrs["flat_field"] = light is not None
+        attrs["plate_map"] = plate is not None
         if region:
             attrs["region_px"] = [*columns, *rows]
         if "fps" in movie.attrs:
@@ -249,6 +272,33 @@ def _estimated_illumination(path: str, selection: Selection, locator: Any) -> np
         for _, frame in first:
             return estimate_illumination(frame, locator)
     return None
+
+
+PLATE_FRAMES = 100
+"""Frames, spread evenly over the selection, in which the plate's texture is looked for."""
+
+
+def _estimated_plate(path: str, selection: Selection, frames: int, locator: Any) -> tuple[np.ndarray | None, int]:
+    """The plate's relative brightness from up to :data:`PLATE_FRAMES` frames spread over the selection
+    (:func:`pipeline.detect.estimate_plate`), on frames divided by the illumination first if ``locator`` does, and
+    the number of frames used. A movie that breaks stops the sampling there (the detection reports the break)."""
+    step = max(1, frames // PLATE_FRAMES)
+    flat, inner = (locator.flat, locator.locator) if isinstance(locator, FlatFielded) else (None, locator)
+    stop = min(selection.start + step * PLATE_FRAMES, selection.start + frames)
+    used = [0]
+
+    def sampled():
+        used[0] = 0
+        with open_movie(path, dataclasses.replace(selection, stop=stop)) as movie:
+            try:
+                for index, frame in movie:
+                    if (index - selection.start) % step == 0:
+                        used[0] += 1
+                        yield flat(frame) if flat is not None else frame
+            except MovieBroken:
+                return
+
+    return estimate_plate(sampled, inner), used[0]
 
 
 def _estimated_diameter(path: str, selection: Selection, config: DetectConfig) -> float:

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -48,7 +49,7 @@ from scipy.spatial import cKDTree
 from scipy.stats import f as f_distribution
 
 from pipeline.config import bounded
-from pipeline.edge_fit import EdgeFitLocator
+from pipeline.edge_fit import EdgeFitLocator, transmittance
 from pipeline.particle_model import TAIL, Look, build_templates, composite, lerp, phase_of, row_spans, solid_spans
 from pipeline.symmetry import SymmetryLocator
 
@@ -66,7 +67,8 @@ class DetectConfig:
     apparent size too with ``fit_size`` (out-of-plane movies); the accurate one steps
     until no centre moves by more than ``tolerance_px``, or for at most ``iterations`` steps (the dense layer at
     φ = 0.80 needs about 20). With ``flat_field``, frames are divided by the illumination estimated from the first
-    one (:func:`estimate_illumination`).
+    one (:func:`estimate_illumination`); with ``plate_map``, the fast method fits against the plate's static texture
+    estimated from the movie (:func:`estimate_plate`).
     """
 
     method: Literal["fast", "accurate", "centroid", "radial-symmetry"]
@@ -79,6 +81,7 @@ class DetectConfig:
     fast_steps: int = bounded(ge=1, le=20)
     fit_size: bool
     flat_field: bool
+    plate_map: bool
     iterations: int = bounded(ge=1, le=100)
     tolerance_px: float = bounded(gt=0, le=0.5)
     supersample: int = bounded(ge=1, le=16)
@@ -372,9 +375,10 @@ def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: flo
 
 
 class FastLocator:
-    """The fast method (:class:`pipeline.edge_fit.EdgeFitLocator`) behind the interface of :class:`JointFitLocator`."""
+    """The fast method (:class:`pipeline.edge_fit.EdgeFitLocator`) behind the interface of :class:`JointFitLocator`;
+    ``plate_map`` is the plate's relative brightness per pixel (:func:`estimate_plate`), None for an even plate."""
 
-    def __init__(self, config: DetectConfig) -> None:
+    def __init__(self, config: DetectConfig, plate_map: np.ndarray | None = None) -> None:
         if not config.diameter_px > 4:
             raise ValueError(f"a locator needs D in px, not {config.diameter_px} (see estimate_diameter)")
         self.config = config
@@ -385,6 +389,7 @@ class FastLocator:
             threshold=config.threshold,
             steps=config.fast_steps,
             fit_size=config.fit_size,
+            plate_map=plate_map,
         )
 
     def locate_array(self, frame: np.ndarray) -> np.ndarray:
@@ -496,16 +501,142 @@ class FlatFielded:
         self.config = locator.config
         self.inverse = (1.0 / light).astype(np.float32)
 
-    def _flat(self, frame: np.ndarray) -> np.ndarray:
+    def flat(self, frame: np.ndarray) -> np.ndarray:
+        """The frame divided by the illumination (float32)."""
         if frame.shape != self.inverse.shape:
             raise ValueError(f"a frame of {frame.shape} against an illumination map of {self.inverse.shape}")
         return cv2.multiply(frame, self.inverse, dtype=cv2.CV_32F)
 
     def locate_array(self, frame: np.ndarray) -> np.ndarray:
-        return self.locator.locate_array(self._flat(frame))
+        return self.locator.locate_array(self.flat(frame))
 
     def locate(self, frame: np.ndarray) -> pd.DataFrame:
-        return self.locator.locate(self._flat(frame))
+        return self.locator.locate(self.flat(frame))
+
+
+PLATE_MIN_WEIGHT = 3.0
+"""A pixel's plate level is taken as measured where its information about it equals that of 3 bare views."""
+PLATE_SMOOTHING_PX = 1.0
+PLATE_FILL_PX = 4.0
+PLATE_OUTLIER = 5.0
+PLATE_PLAUSIBLE = 0.5
+"""A pixel's plate level farther than this fraction from the median is a sphere the locator missed, not plate."""
+PLATE_EXCESS = 2.0
+"""The plate is taken as textured when its per-pixel levels scatter this many times more than their noise gives
+(the texture's variance as large as the noise's). Measured a diameter from the frame's edge over 84 frames: an
+untextured plate gives 0.001–0.43 (the paper window at φ = 0.60–0.80, the small cell's at 0.50 and at 0.72 with
+uneven light divided out), the scenes' ``background`` 6.2–6.5."""
+
+
+def estimate_plate(frames: Callable[[], Iterable[np.ndarray]], locator: FastLocator) -> np.ndarray | None:
+    """The plate's relative brightness m(x, y) (median 1) seen between the spheres of the frames ``frames()`` yields
+    (it is called twice), or None where the plate is even within its noise or too little of it is seen.
+
+    A static background estimate that knows where the spheres are: with T_f(x, y) the plate's transmittance through
+    the spheres ``locator`` finds in frame f (:func:`pipeline.edge_fit.transmittance`), each pixel is modelled as
+    I_f = a (1 − T_f) + p T_f over the frames, a the spheres' brightness there and p the plate's, and (a, p) is
+    solved by linear least squares per pixel — the spheres move, the plate does not, so a pixel half covered in some
+    frames and bare in others tells both. A second pass leaves out the views that miss this model by more than
+    :data:`PLATE_OUTLIER` times the noise. A level far from the plate's median (:data:`PLATE_PLAUSIBLE`) is a
+    sphere that was not found, most often one beyond the frame's edge that stays in view, and is not taken.
+    The levels are smoothed and filled where no frame showed the plate by normalized convolution (Knutsson & Westin,
+    CVPR 1993) with Gaussians of :data:`PLATE_SMOOTHING_PX` and :data:`PLATE_FILL_PX`, each pixel weighted by its
+    information about p. The plate is textured if the levels of the pixels where it is measured
+    (:data:`PLATE_MIN_WEIGHT`) scatter more than their noise allows, Σ (p_k − p̄)² / var(p_k) per pixel above
+    :data:`PLATE_EXCESS`, the noise from the fits' residuals.
+    """
+    tables = []
+    sums = None
+    fitted = None
+    for pass_index in range(2):
+        sums = None
+        for index, frame in enumerate(frames()):
+            image = np.asarray(frame, dtype=np.float64)
+            if pass_index == 0:
+                tables.append(locator.locate_array(frame)[:, :2])
+            elif index >= len(tables):
+                break
+            xs, ys = tables[index][:, 0], tables[index][:, 1]
+            bare = transmittance(image.shape, xs, ys, locator.edges.transparency, locator.edges.radius)
+            covered = 1.0 - bare
+            if fitted is None:
+                keep = np.ones(image.shape)
+            else:
+                spheres, plate, sigma = fitted
+                keep = (np.abs(image - spheres * covered - plate * bare) <= PLATE_OUTLIER * sigma).astype(float)
+            if sums is None:
+                sums = np.zeros((7, *image.shape))
+            sums[0] += keep * covered * covered
+            sums[1] += keep * covered * bare
+            sums[2] += keep * bare * bare
+            sums[3] += keep * covered * image
+            sums[4] += keep * bare * image
+            sums[5] += keep * image * image
+            sums[6] += keep
+        if sums is None:
+            return None
+        solution = _plate_levels(sums)
+        if solution is None:
+            return None
+        fitted = solution[:3]
+    spheres, plate, sigma, weight = solution
+    measured = weight >= PLATE_MIN_WEIGHT
+    typical = float(np.median(plate[measured])) if measured.any() else 0.0
+    measured &= np.abs(plate - typical) <= PLATE_PLAUSIBLE * typical
+    # Whether the plate is textured is judged a diameter from the frame's edge, where spheres beyond it that were
+    # not found pass for plate more often.
+    margin = math.ceil(locator.config.diameter_px)
+    judged = np.zeros_like(measured)
+    judged[margin:-margin, margin:-margin] = measured[margin:-margin, margin:-margin]
+    if judged.sum() < 100:
+        return None
+    level = float(np.average(plate[judged], weights=weight[judged]))
+    statistic = float(np.sum(weight[judged] * (plate[judged] - level) ** 2)) / sigma**2
+    pixels = int(judged.sum())
+    if not statistic / (pixels - 1) > PLATE_EXCESS:
+        return None
+
+    # Only the pixels where the plate is measured enter: one barely bare view fixes p poorly and wildly.
+    used = np.where(measured, weight, 0.0)
+
+    def smoothed(width: float) -> tuple[np.ndarray, np.ndarray]:
+        total = cv2.GaussianBlur(used * plate, (0, 0), width, borderType=cv2.BORDER_REFLECT)
+        mass = cv2.GaussianBlur(used, (0, 0), width, borderType=cv2.BORDER_REFLECT)
+        return total, mass
+
+    near, near_weight = smoothed(PLATE_SMOOTHING_PX)
+    wide, wide_weight = smoothed(PLATE_FILL_PX)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        relative = np.where(
+            near_weight >= 0.5 * PLATE_MIN_WEIGHT,
+            near / near_weight,
+            np.where(wide_weight > 1e-3, wide / wide_weight, level),
+        )
+    return relative / np.median(relative)
+
+
+def _plate_levels(sums: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, np.ndarray] | None:
+    """From the sums of :func:`estimate_plate`: per pixel the spheres' and the plate's levels a and p, the noise
+    (the RMS residual pooled over the frame), and per pixel the information about p in units of the noise's
+    variance."""
+    uu, uv, vv, ui, vi, ii, views = sums
+    determinant = uu * vv - uv * uv
+    with np.errstate(invalid="ignore", divide="ignore"):
+        solvable = determinant > 1e-6 * np.maximum(uu * vv, 1e-300)
+        spheres = np.where(solvable, (vv * ui - uv * vi) / determinant, 0.0)
+        # Where the spheres never reach, the plate is the mean and carries Σ T² of information.
+        plate = np.where(solvable, (uu * vi - uv * ui) / determinant, vi / vv)
+        weight = np.where(solvable, determinant / np.maximum(uu, 1e-300), vv)
+    plate = np.where(np.isfinite(plate), plate, 0.0)
+    weight = np.where(np.isfinite(weight), weight, 0.0)
+    residual = ii - spheres * ui - plate * vi
+    freedom = float(np.sum(views)) - 2.0 * views.size
+    if not freedom > 0:
+        return None
+    variance = float(np.sum(residual)) / freedom
+    if not variance > 0:
+        return None
+    return spheres, plate, math.sqrt(variance), weight
 
 
 def _vertex(image: np.ndarray, rows: np.ndarray, cols: np.ndarray, axis: int) -> np.ndarray:

@@ -277,14 +277,16 @@ def neighbours(xs, ys, reach):  # pragma: no cover - compiled
 
 
 @numba.njit(nogil=True, cache=True, fastmath=True)
-def _normal_equations(dx, dy, value, others, pixels, peak, contrast, size, transparency, slope, scale, sums):
+def _normal_equations(dx, dy, value, others, level, pixels, peak, plate, size, transparency, slope, scale, sums):
     # pragma: no cover - compiled
     """Fill ``sums`` with the normal equations of one sphere's annulus pixels (the first ``pixels`` of the buffers)
     for its (x, y, A, B, q): JᵀJ's upper triangle row by row, then Jᵀr, then Σr². One flat loop, so that it compiles
     to vector code.
 
-    The sphere's profile is the table's at ρ = √q r (q = (R/R_sphere)² = ``size``), so
-    ∂μ/∂x = −c T_others q (α′/ρ)(ρ) (x − x_c) and ∂μ/∂q = c T_others (α′/ρ)(ρ) r² / 2, c = A − B."""
+    The model is μ = A − (A − B m) T, m the plate's relative brightness at the pixel (``level``; 1 without a plate
+    map) and T the transmittance through this sphere and its neighbours. The sphere's profile is the table's at
+    ρ = √q r (q = (R/R_sphere)² = ``size``), so ∂μ/∂x = −c T_others q (α′/ρ)(ρ) (x − x_c) and
+    ∂μ/∂q = c T_others (α′/ρ)(ρ) r² / 2, c = A − B m; ∂μ/∂A = 1 − T, ∂μ/∂B = m T."""
     s00 = s01 = s02 = s03 = s04 = s11 = s12 = s13 = s14 = s22 = s23 = s24 = s33 = s34 = s44 = 0.0
     v0 = v1 = v2 = v3 = v4 = squares = 0.0
     for j in range(pixels):
@@ -294,31 +296,33 @@ def _normal_equations(dx, dy, value, others, pixels, peak, contrast, size, trans
         f = u - i
         o = others[j]
         t = o * (transparency[i] + (transparency[i + 1] - transparency[i]) * f)
+        contrast = peak - plate * level[j]
         g = contrast * o * (slope[i] + (slope[i + 1] - slope[i]) * f)
         residual = value[j] - (peak - contrast * t)
         jx = -g * size * dx[j]
         jy = -g * size * dy[j]
         ja = 1.0 - t
+        jb = level[j] * t
         jq = 0.5 * g * r2
         s00 += jx * jx
         s01 += jx * jy
         s02 += jx * ja
-        s03 += jx * t
+        s03 += jx * jb
         s04 += jx * jq
         s11 += jy * jy
         s12 += jy * ja
-        s13 += jy * t
+        s13 += jy * jb
         s14 += jy * jq
         s22 += ja * ja
-        s23 += ja * t
+        s23 += ja * jb
         s24 += ja * jq
-        s33 += t * t
-        s34 += t * jq
+        s33 += jb * jb
+        s34 += jb * jq
         s44 += jq * jq
         v0 += jx * residual
         v1 += jy * residual
         v2 += ja * residual
-        v3 += t * residual
+        v3 += jb * residual
         v4 += jq * residual
         squares += residual * residual
     sums[0] = s00
@@ -390,7 +394,8 @@ def _lens_rows(x_offset, y_offset, here, there):  # pragma: no cover - compiled
 
 @numba.njit(nogil=True, cache=True)
 def _buffers(radius):  # pragma: no cover - compiled
-    """Work arrays for :func:`_gather`: pixel offsets, values, neighbours' transmittance, and row starts."""
+    """Work arrays for :func:`_gather`: pixel offsets, values, neighbours' transmittance, row offsets and starts,
+    and the plate's relative brightness."""
     lo = radius - FIT_HALF_WIDTH_PX
     hi = radius + FIT_HALF_WIDTH_PX
     rows = int(2 * hi) + 3
@@ -402,15 +407,18 @@ def _buffers(radius):  # pragma: no cover - compiled
         np.empty(capacity),
         np.empty(rows),
         np.empty(rows + 1, dtype=np.int64),
+        np.empty(capacity),
     )
 
 
 @numba.njit(nogil=True, cache=True)
-def _gather(image, m, xs, ys, sizes, starts, near, radius, transparency, stride, buffers):  # pragma: no cover
+def _gather(image, plate_map, m, xs, ys, sizes, starts, near, radius, transparency, stride, buffers):
+    # pragma: no cover - compiled
     """Copy sphere ``m``'s annulus |r − R| ≤ 2 px (every ``stride``-th row) into ``buffers``, with the plate's
-    transmittance through its neighbours, Π (1 − α_n), multiplied in over the rows each neighbour can reach.
-    Returns the number of pixels."""
-    dx, dy, value, others, row_y, row_first = buffers
+    transmittance through its neighbours, Π (1 − α_n), multiplied in over the rows each neighbour can reach, and the
+    plate's relative brightness from ``plate_map`` (1 where the map is 1 × 1). Returns the number of pixels."""
+    dx, dy, value, others, row_y, row_first, level = buffers
+    textured = plate_map.shape[0] == image.shape[0] and plate_map.shape[1] == image.shape[1]
     height, width = image.shape
     outer = radius + TRANSMITTANCE_REACH_PX[1]
     lo = radius - FIT_HALF_WIDTH_PX
@@ -446,6 +454,7 @@ def _gather(image, m, xs, ys, sizes, starts, near, radius, transparency, stride,
                 dy[pixels] = yy
                 value[pixels] = image[y, x]
                 others[pixels] = 1.0
+                level[pixels] = plate_map[y, x] if textured else 1.0
                 pixels += 1
     row_first[row_count] = pixels
     for i in range(starts[m], starts[m + 1]):
@@ -467,7 +476,7 @@ def _gather(image, m, xs, ys, sizes, starts, near, radius, transparency, stride,
 
 @numba.njit(nogil=True, cache=True)
 def fit_edges(
-    image, xs, ys, peaks_, plates, sizes, fit_size, transparency, slope, radius, steps, active, ep, noise
+    image, plate_map, xs, ys, peaks_, plates, sizes, fit_size, transparency, slope, radius, steps, active, ep, noise
 ):  # pragma: no cover - compiled
     """``steps`` block-Jacobi Gauss–Newton steps of every sphere's (x, y, A, B) on its edge annulus, in place;
     ``ep`` gets each centre's standard error (inf where the normal equations are singular), ``noise`` the RMS
@@ -476,14 +485,16 @@ def fit_edges(
     spheres marked ``active`` step; the others stay as they are and serve as neighbours.
 
     ``transparency`` and ``slope`` tabulate 1 − α and α′/r in r² (:func:`opacity_tables`); each step gathers every
-    sphere's annulus with its neighbours at their positions before the step (:func:`_gather`).
+    sphere's annulus with its neighbours at their positions before the step (:func:`_gather`). ``plate_map`` is the
+    plate's relative brightness per pixel (:func:`pipeline.detect.estimate_plate`), or a 1 × 1 array for an even
+    plate; each sphere's B then scales it.
     """
     count = xs.shape[0]
     hi = radius + FIT_HALF_WIDTH_PX
     outer = radius + TRANSMITTANCE_REACH_PX[1]
     scale = 1.0 / TABLE_STEP_PX2
     buffers = _buffers(radius)
-    dx, dy, value, others = buffers[0], buffers[1], buffers[2], buffers[3]
+    dx, dy, value, others, level = buffers[0], buffers[1], buffers[2], buffers[3], buffers[6]
     sums = np.zeros(21)
     old_x = np.empty(count)
     old_y = np.empty(count)
@@ -506,14 +517,16 @@ def fit_edges(
                 continue
             cx = old_x[m]
             cy = old_y[m]
-            pixels = _gather(image, m, old_x, old_y, old_sizes, starts, near, radius, transparency, stride, buffers)
+            pixels = _gather(
+                image, plate_map, m, old_x, old_y, old_sizes, starts, near, radius, transparency, stride, buffers
+            )
             if pixels <= 10:
                 ep[m] = np.inf
                 continue
             peak = peaks_[m]
             plate = plates[m]
             _normal_equations(
-                dx, dy, value, others, pixels, peak, peak - plate, old_sizes[m], transparency, slope, scale, sums
+                dx, dy, value, others, level, pixels, peak, plate, old_sizes[m], transparency, slope, scale, sums
             )
             k = 0
             for i in range(5):
@@ -628,6 +641,24 @@ def border_caps(image, xs, ys, half, radius):  # pragma: no cover - compiled
     return np.array(found_x, dtype=np.float64), np.array(found_y, dtype=np.float64)
 
 
+@numba.njit(nogil=True, cache=True)
+def transmittance(shape, xs, ys, transparency, radius):  # pragma: no cover - compiled
+    """The plate's transmittance Π (1 − α_m) through spheres at (``xs``, ``ys``) over a frame of ``shape``, from
+    the table of :func:`opacity_tables` (0 inside R − 4 px, 1 beyond R + 5 px)."""
+    height, width = shape
+    out = np.ones((height, width))
+    reach = radius + TRANSMITTANCE_REACH_PX[1]
+    scale = 1.0 / TABLE_STEP_PX2
+    end = float(transparency.shape[0] - 2)
+    for m in range(xs.shape[0]):
+        for y in range(max(0, math.ceil(ys[m] - reach)), min(height - 1, math.floor(ys[m] + reach)) + 1):
+            for x in range(max(0, math.ceil(xs[m] - reach)), min(width - 1, math.floor(xs[m] + reach)) + 1):
+                u = min(((x - xs[m]) ** 2 + (y - ys[m]) ** 2) * scale, end)
+                i = int(u)
+                out[y, x] *= transparency[i] + (transparency[i + 1] - transparency[i]) * (u - i)
+    return out
+
+
 def levels(image: np.ndarray) -> tuple[float, float]:
     """Plate and sphere levels of a frame: its 5th and 99.5th percentiles (a histogram for integer pixels)."""
     if image.dtype.kind == "u":
@@ -666,7 +697,7 @@ def _converged(x, y, peak, plates, ep, start_x, start_y, radius):  # pragma: no 
 
 
 @numba.njit(nogil=True, cache=True)
-def overlap_starts(image, x, y, peak, plates, sizes, noise, keep, radius, transparency):  # pragma: no cover
+def overlap_starts(image, plate_map, x, y, peak, plates, sizes, noise, keep, radius, transparency):  # pragma: no cover
     """Starts for spheres hidden in another's blob (overlapping projections, which give one candidate).
 
     A fit whose annulus residual is large (:data:`MISFIT_FACTOR`, :data:`MISFIT_CONTRAST`) has unmodelled light:
@@ -684,7 +715,7 @@ def overlap_starts(image, x, y, peak, plates, sizes, noise, keep, radius, transp
     outer = radius + TRANSMITTANCE_REACH_PX[1]
     scale = 1.0 / TABLE_STEP_PX2
     buffers = _buffers(radius)
-    dx, dy, value, others = buffers[0], buffers[1], buffers[2], buffers[3]
+    dx, dy, value, others, level = buffers[0], buffers[1], buffers[2], buffers[3], buffers[6]
     starts = np.zeros(1, dtype=np.int64)
     near = np.zeros(0, dtype=np.int64)
     have_neighbours = False
@@ -695,14 +726,14 @@ def overlap_starts(image, x, y, peak, plates, sizes, noise, keep, radius, transp
         if not have_neighbours:  # found once, for the first misfit of the frame
             starts, near = neighbours(x, y, hi + outer)
             have_neighbours = True
-        pixels = _gather(image, m, x, y, sizes, starts, near, radius, transparency, 1, buffers)
+        pixels = _gather(image, plate_map, m, x, y, sizes, starts, near, radius, transparency, 1, buffers)
         sx = sy = 0.0
         count = 0
         for j in range(pixels):
             u = (dx[j] * dx[j] + dy[j] * dy[j]) * sizes[m] * scale
             i = int(u)
             own = transparency[i] + (transparency[i + 1] - transparency[i]) * (u - i)
-            if value[j] - (peak[m] - contrast * others[j] * own) > 0.5 * contrast:
+            if value[j] - (peak[m] - (peak[m] - plates[m] * level[j]) * others[j] * own) > 0.5 * contrast:
                 sx += dx[j]
                 sy += dy[j]
                 count += 1
@@ -745,7 +776,8 @@ def disc_mean(image, cx, cy, reach):  # pragma: no cover - compiled
 
 
 @numba.njit(nogil=True, cache=True)
-def refine(image, xs, ys, plate, top, radius, transparency, slope, steps, fit_size, area):  # pragma: no cover
+def refine(image, plate_map, xs, ys, plate, top, radius, transparency, slope, steps, fit_size, area):
+    # pragma: no cover - compiled
     """From candidate centres to the table of one frame: chord starts, caps at the frame's edge, the edge fit, a
     second fit with the spheres found hidden in another's blob (:func:`overlap_starts`) if any, and the rows
     (x, y, mass, size, ecc, signal, ep) of the spheres that converged, all finite.
@@ -769,9 +801,11 @@ def refine(image, xs, ys, plate, top, radius, transparency, slope, steps, fit_si
     noise = np.full(count, np.inf)
     sizes = np.ones(count)
     everyone = np.ones(count, dtype=np.bool_)
-    fit_edges(image, x, y, peak, plates, sizes, fit_size, transparency, slope, radius, steps, everyone, ep, noise)
+    fit_edges(
+        image, plate_map, x, y, peak, plates, sizes, fit_size, transparency, slope, radius, steps, everyone, ep, noise
+    )
     keep = _converged(x, y, peak, plates, ep, start_x, start_y, radius)
-    hidden_x, hidden_y = overlap_starts(image, x, y, peak, plates, sizes, noise, keep, radius, transparency)
+    hidden_x, hidden_y = overlap_starts(image, plate_map, x, y, peak, plates, sizes, noise, keep, radius, transparency)
     if hidden_x.shape[0]:
         chord_starts(image, hidden_x, hidden_y, half, radius, 2)
         extra = hidden_x.shape[0]
@@ -794,7 +828,9 @@ def refine(image, xs, ys, plate, top, radius, transparency, slope, steps, fit_si
                 if (x[m] - hidden_x[h]) ** 2 + (y[m] - hidden_y[h]) ** 2 < reach2:
                     near[m] = True
                     break
-        fit_edges(image, x, y, peak, plates, sizes, fit_size, transparency, slope, radius, steps, near, ep, noise)
+        fit_edges(
+            image, plate_map, x, y, peak, plates, sizes, fit_size, transparency, slope, radius, steps, near, ep, noise
+        )
         keep = _converged(x, y, peak, plates, ep, start_x, start_y, radius)
         # A hidden sphere must fit about as well as the frame's others (its ep is larger, part of its edge being
         # hidden); a start sent into a gap by light from elsewhere (a cap at the frame's edge, say) does not.
@@ -839,6 +875,9 @@ class EdgeFitLocator:
         Gauss–Newton steps (the accuracy knob; 2 reach ≈ 0.8 × the Cramér–Rao bound on the paper window).
     fit_size
         Fit each sphere's apparent radius too (for layers whose spheres move out of the focal plane).
+    plate_map
+        The plate's relative brightness per pixel of the frames to come (:func:`pipeline.detect.estimate_plate`), or
+        None for an even plate.
     """
 
     def __init__(
@@ -849,8 +888,10 @@ class EdgeFitLocator:
         threshold: float,
         steps: int,
         fit_size: bool,
+        plate_map: np.ndarray | None = None,
     ) -> None:
         self.radius = 0.5 * diameter_px
+        self.plate_map = np.ones((1, 1)) if plate_map is None else np.ascontiguousarray(plate_map, dtype=np.float64)
         self.factor = shrink_factor(diameter_px)
         shrunk = diameter_px / self.factor
         self.shrunk_radius = 0.5 * shrunk
@@ -883,8 +924,21 @@ class EdgeFitLocator:
         if found is None:
             return np.zeros((0, 7))
         xs, ys, plate, top = found
+        if self.plate_map.shape[0] > 1 and self.plate_map.shape != frame.shape:
+            raise ValueError(f"a frame of {frame.shape} against a plate map of {self.plate_map.shape}")
         return refine(
-            frame, xs, ys, plate, top, self.radius, self.transparency, self.slope, self.steps, self.fit_size, self.area
+            frame,
+            self.plate_map,
+            xs,
+            ys,
+            plate,
+            top,
+            self.radius,
+            self.transparency,
+            self.slope,
+            self.steps,
+            self.fit_size,
+            self.area,
         )
 
 
@@ -904,4 +958,5 @@ __all__ = [
     "separation_kernel",
     "shrink",
     "shrink_factor",
+    "transmittance",
 ]

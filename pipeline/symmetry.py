@@ -37,6 +37,8 @@ MASK_MARGIN_PX = 2.0
 CENTROID_TOLERANCE_PX = 1e-3
 CENTROID_ITERATIONS = 20
 SYMMETRY_ROUNDS = 3
+PATCH_SLACK_PX = 5.0
+"""How far a radial-symmetry centre may move from where its pass began (the patch reaches this beyond the mask)."""
 PROFILE_BIN_PX = 0.5
 TOP_PERCENTILE = 99.9
 """The smoothed frame's level taken as the spheres' peak, for the candidates' threshold."""
@@ -157,13 +159,18 @@ def iterative_centroid(image, xs, ys, plate, radius, others_x, others_y, starts,
 
 
 @numba.njit(nogil=True, cache=True)
-def radial_symmetry(image, xs, ys, radius, others_x, others_y, starts, near):  # pragma: no cover - compiled
-    """Radial-symmetry centres (module docstring), moved in place in ``xs``, ``ys``, and their standard errors;
-    NaN where the gradients do not fix a point. Corners nearer to a neighbour (at ``others_x``, ``others_y``; the
-    CSR lists ``starts``, ``near``) than to the centre are left out."""
+def radial_symmetry(image, xs, ys, radius, others_x, others_y, starts, near, with_ep):  # pragma: no cover
+    """Radial-symmetry centres (module docstring), moved in place in ``xs``, ``ys``, and, with ``with_ep``, their
+    standard errors (NaN otherwise, and where the gradients do not fix a point).
+
+    Corners nearer to a neighbour than to the sphere, among the centres ``others_x``, ``others_y`` (this sphere's
+    included; the CSR lists ``starts``, ``near``), are left out: the cell is that of the centres given, so the
+    gradients are computed and smoothed once, over a patch reaching :data:`PATCH_SLACK_PX` beyond the mask.
+    """
     height, width = image.shape
     mask = radius + MASK_MARGIN_PX
-    side = int(2 * mask) + 6
+    reach = mask + PATCH_SLACK_PX
+    side = int(2 * reach) + 4
     count = xs.shape[0]
     ep = np.full(count, np.nan)
     raw = np.zeros((side, side, 2))  # gradient at the pixel corners (x + 1/2, y + 1/2)
@@ -174,55 +181,60 @@ def radial_symmetry(image, xs, ys, radius, others_x, others_y, starts, near):  #
     for m in range(count):
         cx = xs[m]
         cy = ys[m]
-        ok = True
-        m00 = m01 = m11 = determinant = 0.0
-        x0 = y0 = rows = columns = 0
-        for round_index in range(SYMMETRY_ROUNDS + 1):
-            last = round_index == SYMMETRY_ROUNDS
-            # Pixels x0 … x0 + columns, rows likewise: corners within the mask and one beyond, for the smoothing.
-            x0 = max(0, math.floor(cx - mask) - 1)
-            y0 = max(0, math.floor(cy - mask) - 1)
-            columns = min(width - 1, math.ceil(cx + mask) + 1) - x0
-            rows = min(height - 1, math.ceil(cy + mask) + 1) - y0
-            if rows < 3 or columns < 3:
-                ok = False
-                break
-            for j in range(rows):
-                for i in range(columns):
+        # Corners (x0 + i + 1/2, y0 + j + 1/2), i < columns, j < rows, from pixels x0 … x0 + columns.
+        x0 = max(0, math.floor(cx - reach))
+        y0 = max(0, math.floor(cy - reach))
+        columns = min(width - 1, math.ceil(cx + reach)) - x0
+        rows = min(height - 1, math.ceil(cy + reach)) - y0
+        if rows < 3 or columns < 3:
+            xs[m] = np.nan
+            ys[m] = np.nan
+            continue
+        for j in range(rows):
+            for i in range(columns):
+                # A neighbour's edge is left out before the smoothing could spread it into this cell.
+                own = _own(x0 + i + 0.5, y0 + j + 0.5, others_x[m], others_y[m], m, others_x, others_y, starts, near)
+                inside[j, i] = own
+                if own:
                     a = float(image[y0 + j, x0 + i])  # unsigned pixels would wrap in the differences
                     b = float(image[y0 + j, x0 + i + 1])
                     c = float(image[y0 + j + 1, x0 + i])
                     e = float(image[y0 + j + 1, x0 + i + 1])
-                    # A neighbour's edge is left out before the smoothing could spread it into this cell.
-                    own = _own(x0 + i + 0.5, y0 + j + 0.5, cx, cy, m, others_x, others_y, starts, near)
-                    inside[j, i] = own
-                    raw[j, i, 0] = 0.5 * ((b - a) + (e - c)) if own else 0.0
-                    raw[j, i, 1] = 0.5 * ((c - a) + (e - b)) if own else 0.0
-            # Parthasarathy's 3 × 3 average of the gradient (over the corners that exist at the patch's edge).
-            for j in range(rows):
-                for i in range(columns):
-                    sx = sy = 0.0
-                    n = 0
-                    for jj in range(max(j - 1, 0), min(j + 2, rows)):
-                        for ii in range(max(i - 1, 0), min(i + 2, columns)):
-                            sx += raw[jj, ii, 0]
-                            sy += raw[jj, ii, 1]
-                            n += 1
-                    smooth[j, i, 0] = sx / n
-                    smooth[j, i, 1] = sy / n
+                    raw[j, i, 0] = 0.5 * ((b - a) + (e - c))
+                    raw[j, i, 1] = 0.5 * ((c - a) + (e - b))
+                else:
+                    raw[j, i, 0] = 0.0
+                    raw[j, i, 1] = 0.0
+        # Parthasarathy's 3 × 3 average of the gradient (over the corners that exist at the patch's edge).
+        for j in range(rows):
+            for i in range(columns):
+                sx = sy = 0.0
+                n = 0
+                for jj in range(max(j - 1, 0), min(j + 2, rows)):
+                    for ii in range(max(i - 1, 0), min(i + 2, columns)):
+                        sx += raw[jj, ii, 0]
+                        sy += raw[jj, ii, 1]
+                        n += 1
+                smooth[j, i, 0] = sx / n
+                smooth[j, i, 1] = sy / n
+        ok = True
+        m00 = m01 = m11 = determinant = 0.0
+        rounds = SYMMETRY_ROUNDS + 1 if with_ep else SYMMETRY_ROUNDS
+        for round_index in range(rounds):
+            last = with_ep and round_index == SYMMETRY_ROUNDS
             m00 = m01 = m11 = b0 = b1 = 0.0
             for j in range(rows):
                 for i in range(columns):
+                    if last:
+                        kernel[j, i, :] = 0.0
+                    if not inside[j, i]:
+                        continue
                     px = x0 + i + 0.5
                     py = y0 + j + 0.5
                     qx = cx - px
                     qy = cy - py
                     d2 = qx * qx + qy * qy
-                    if last:
-                        kernel[j, i, :] = 0.0
                     if d2 > mask * mask or d2 < 1e-6:
-                        continue
-                    if not inside[j, i]:
                         continue
                     d = math.sqrt(d2)
                     # The line's normal n ∝ (−gy, gx); weight |g|²/d, so w n̂ n̂ᵀ = n nᵀ / d.
@@ -249,12 +261,17 @@ def radial_symmetry(image, xs, ys, radius, others_x, others_y, starts, near):  #
                 break
             cx = (m11 * b0 - m01 * b1) / determinant
             cy = (m00 * b1 - m01 * b0) / determinant
-            if not (np.isfinite(cx) and np.isfinite(cy)):
+            # A centre beyond the patch's slack has left the sphere it started on.
+            if not (abs(cx - xs[m]) < PATCH_SLACK_PX and abs(cy - ys[m]) < PATCH_SLACK_PX):
                 ok = False
                 break
         if not ok:
             xs[m] = np.nan
             ys[m] = np.nan
+            continue
+        xs[m] = cx
+        ys[m] = cy
+        if not with_ep:
             continue
         # Back through the smoothing to the raw corner gradients, then to their four pixels: δF = −M δc = Σ s δI.
         sensitivity[: rows + 1, : columns + 1, :] = 0.0
@@ -292,10 +309,7 @@ def radial_symmetry(image, xs, ys, radius, others_x, others_y, starts, near):  #
                 s11 += v * v
         var_x = i00 * (i00 * s00 + i01 * s01) + i01 * (i00 * s01 + i01 * s11)
         var_y = i01 * (i01 * s00 + i11 * s01) + i11 * (i01 * s01 + i11 * s11)
-        sigma = profile_noise(image, cx, cy, radius)
-        xs[m] = cx
-        ys[m] = cy
-        ep[m] = sigma * math.sqrt(max(0.5 * (var_x + var_y), 0.0))
+        ep[m] = profile_noise(image, cx, cy, radius) * math.sqrt(max(0.5 * (var_x + var_y), 0.0))
     return ep
 
 
@@ -408,15 +422,16 @@ class SymmetryLocator:
         if not len(start_x):
             return np.zeros((0, 7))
         starts, near = neighbours(start_x, start_y, 2.0 * (self.radius + MASK_MARGIN_PX))
-        # Twice: the second time with the neighbours' Voronoi cells drawn about their refined centres.
+        # Twice: the second time from the first's centres, with the Voronoi cells drawn about them.
         x, y = start_x.copy(), start_y.copy()
-        for _ in range(2):
-            others_x, others_y = np.nan_to_num(x, nan=1e9), np.nan_to_num(y, nan=1e9)
-            x, y = start_x.copy(), start_y.copy()
+        for final in (False, True):
+            lost = ~np.isfinite(x)
+            x[lost], y[lost] = start_x[lost], start_y[lost]
+            others_x, others_y = x.copy(), y.copy()
             if self.method == "centroid":
                 mass, ep = iterative_centroid(frame, x, y, plate, self.radius, others_x, others_y, starts, near)
             else:
-                ep = radial_symmetry(frame, x, y, self.radius, others_x, others_y, starts, near)
+                ep = radial_symmetry(frame, x, y, self.radius, others_x, others_y, starts, near, final)
         if self.method != "centroid":
             mass = window_mass(frame, x, y, plate, self.radius, starts, near)
         return _table(frame, x, y, start_x, start_y, mass, ep, plate, self.radius)

@@ -1,5 +1,5 @@
 """The fast method's own parts: its opacity tables, the per-sphere size for out-of-plane pairs, the flat field for
-uneven light, and the CLI's choice of method, threads and region."""
+uneven light, the plate map for a textured plate, and the CLI's choice of method, threads and region."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from pipeline.cli import main
-from pipeline.detect import FlatFielded, estimate_illumination, make_locator
+from pipeline.detect import FastLocator, FlatFielded, estimate_illumination, estimate_plate, make_locator
 from pipeline.edge_fit import TABLE_STEP_PX2, TRANSMITTANCE_REACH_PX, opacity_tables
 from synthetic.render import Camera, FrameInput, frame_inputs
 from synthetic.simulate import simulate
@@ -125,4 +125,61 @@ def test_uneven_light_is_fitted_and_divided_out():
             _render(FrameInput(np.array([200.0]), np.array([200.0]), np.zeros(1), np.zeros(1))), locator
         )
         is None
+    )
+
+
+@pytest.fixture(scope="module")
+def textured():
+    """48 frames of the small cell's window at φ = 0.72 on the sand-blasted plate (``background``), with the CRLB of
+    the last four."""
+    scene = small_scene("particles.phi=0.72", "run.frames=48", "effects.background=true")
+    camera = Camera(scene)
+    _, inputs = frame_inputs(simulate(scene).truth, scene)
+    frames, checked = [], []
+    for index, spheres in enumerate(inputs):
+        expected = camera.expected(spheres)
+        frames.append(camera.digitize(expected, index))
+        if index >= len(inputs) - 4:
+            checked.append((frames[-1], spheres, camera.crlb(spheres, expected)[0]))
+    return scene, camera, inputs, frames, checked
+
+
+def test_the_plate_map_is_the_rendered_texture(textured):
+    """From 48 frames: correlation 0.94 with the rendered plate a diameter from the frame's edge, RMS 0.029."""
+    scene, camera, _, frames, _ = textured
+    locator = FastLocator(config(method="fast", diameter_px=scene.diameter_px))
+    plate = estimate_plate(lambda: iter(frames), locator)
+    truth = camera.plate / np.median(camera.plate)  # 8 % texture
+    margin = int(scene.diameter_px)
+    inner = (slice(margin, -margin), slice(margin, -margin))
+    assert plate is not None and plate.shape == truth.shape
+    assert np.corrcoef(plate[inner].ravel(), truth[inner].ravel())[0, 1] > 0.9
+    assert np.sqrt(np.mean((plate[inner] - truth[inner]) ** 2)) < 0.04
+
+
+def test_fitting_against_the_plate_map_removes_the_texture_bias(textured):
+    """Median |error| / CRLB in x: 2.79 against an even plate, 1.09 against the map."""
+    scene, _, _, frames, checked = textured
+    config_ = config(method="fast", diameter_px=scene.diameter_px)
+    plate = estimate_plate(lambda: iter(frames), FastLocator(config_))
+    d = scene.diameter_px
+    medians = {}
+    for name, locator in (("even", FastLocator(config_)), ("map", FastLocator(config_, plate))):
+        ratios = []
+        for image, spheres, crlb_x in checked:
+            table = locator.locate_array(image)
+            inside = (spheres.x > d / 2) & (spheres.x < 511 - d / 2) & (spheres.y > d / 2) & (spheres.y < 511 - d / 2)
+            distance, match = cKDTree(table[:, :2]).query(np.column_stack([spheres.x, spheres.y]))
+            assert np.all(distance[inside] < 1.0)
+            ratios.append(np.abs(table[match, 0] - spheres.x)[inside] / crlb_x[inside])
+        medians[name] = np.median(np.concatenate(ratios))
+    assert medians["map"] < 1.2 < 2.0 < medians["even"], medians
+
+
+def test_an_even_plate_gives_no_map(textured):
+    scene, _, inputs, _, _ = textured
+    even = Camera(small_scene("particles.phi=0.72", "run.frames=48"))
+    frames = [even.digitize(even.expected(spheres), index) for index, spheres in enumerate(inputs)]
+    assert (
+        estimate_plate(lambda: iter(frames), FastLocator(config(method="fast", diameter_px=scene.diameter_px))) is None
     )

@@ -551,28 +551,20 @@ def estimate_plate(frames: Callable[[], Iterable[np.ndarray]], locator: FastLoca
     for pass_index in range(2):
         sums = None
         for index, frame in enumerate(frames()):
-            image = np.asarray(frame, dtype=np.float64)
+            image = np.asarray(frame)
             if pass_index == 0:
                 tables.append(locator.locate_array(frame)[:, :2])
             elif index >= len(tables):
                 break
             xs, ys = tables[index][:, 0], tables[index][:, 1]
             bare = transmittance(image.shape, xs, ys, locator.edges.transparency, locator.edges.radius)
-            covered = 1.0 - bare
-            if fitted is None:
-                keep = np.ones(image.shape)
-            else:
-                spheres, plate, sigma = fitted
-                keep = (np.abs(image - spheres * covered - plate * bare) <= PLATE_OUTLIER * sigma).astype(float)
             if sums is None:
                 sums = np.zeros((7, *image.shape))
-            sums[0] += keep * covered * covered
-            sums[1] += keep * covered * bare
-            sums[2] += keep * bare * bare
-            sums[3] += keep * covered * image
-            sums[4] += keep * bare * image
-            sums[5] += keep * image * image
-            sums[6] += keep
+            if fitted is None:
+                _accumulate_plate(sums, image, bare, image, image, np.inf)
+            else:
+                spheres, plate, sigma = fitted
+                _accumulate_plate(sums, image, bare, spheres, plate, PLATE_OUTLIER * sigma)
         if sums is None:
             return None
         solution = _plate_levels(sums)
@@ -613,6 +605,27 @@ def estimate_plate(frames: Callable[[], Iterable[np.ndarray]], locator: FastLoca
             np.where(wide_weight > 1e-3, wide / wide_weight, level),
         )
     return relative / np.median(relative)
+
+
+@numba.njit(nogil=True, cache=True)
+def _accumulate_plate(sums, image, bare, spheres, plate, limit):  # pragma: no cover - compiled
+    """Add one frame's views to the sums of :func:`estimate_plate` (Σ u², Σ u v, Σ v², Σ u I, Σ v I, Σ I², views;
+    u = 1 − T, v = T), leaving out views whose residual from the levels ``spheres``, ``plate`` exceeds ``limit``."""
+    height, width = image.shape
+    for y in range(height):
+        for x in range(width):
+            v = bare[y, x]
+            u = 1.0 - v
+            value = float(image[y, x])
+            if limit < np.inf and abs(value - spheres[y, x] * u - plate[y, x] * v) > limit:
+                continue
+            sums[0, y, x] += u * u
+            sums[1, y, x] += u * v
+            sums[2, y, x] += v * v
+            sums[3, y, x] += u * value
+            sums[4, y, x] += v * value
+            sums[5, y, x] += value * value
+            sums[6, y, x] += 1.0
 
 
 def _plate_levels(sums: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, np.ndarray] | None:

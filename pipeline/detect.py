@@ -519,6 +519,10 @@ PLATE_MIN_WEIGHT = 3.0
 PLATE_SMOOTHING_PX = 1.0
 PLATE_FILL_PX = 4.0
 PLATE_OUTLIER = 5.0
+PLATE_CHECK_EVERY = 10
+PLATE_GAIN = 0.98
+"""The map is kept if the spheres' median ``ep`` on every :data:`PLATE_CHECK_EVERY` th frame falls below this
+fraction of what it is against an even plate."""
 PLATE_PLAUSIBLE = 0.5
 """A pixel's plate level farther than this fraction from the median is a sphere the locator missed, not plate."""
 PLATE_EXCESS = 2.0
@@ -529,8 +533,8 @@ uneven light divided out), the scenes' ``background`` 6.2–6.5."""
 
 
 def estimate_plate(frames: Callable[[], Iterable[np.ndarray]], locator: FastLocator) -> np.ndarray | None:
-    """The plate's relative brightness m(x, y) (median 1) seen between the spheres of the frames ``frames()`` yields
-    (it is called twice), or None where the plate is even within its noise or too little of it is seen.
+    """The plate's relative brightness m(x, y) (median 1) seen between the spheres of the frames ``frames()`` yields,
+    or None where the plate is even within its noise or too little of it is seen.
 
     A static background estimate that knows where the spheres are: with T_f(x, y) the plate's transmittance through
     the spheres ``locator`` finds in frame f (:func:`pipeline.edge_fit.transmittance`), each pixel is modelled as
@@ -543,7 +547,8 @@ def estimate_plate(frames: Callable[[], Iterable[np.ndarray]], locator: FastLoca
     CVPR 1993) with Gaussians of :data:`PLATE_SMOOTHING_PX` and :data:`PLATE_FILL_PX`, each pixel weighted by its
     information about p. The plate is textured if the levels of the pixels where it is measured
     (:data:`PLATE_MIN_WEIGHT`) scatter more than their noise allows, Σ (p_k − p̄)² / var(p_k) per pixel above
-    :data:`PLATE_EXCESS`, the noise from the fits' residuals.
+    :data:`PLATE_EXCESS`, the noise from the fits' residuals, and if fitting the spheres against the map lowers their
+    ``ep`` (:data:`PLATE_GAIN`; ``frames()`` is called a third time).
     """
     tables = []
     sums = None
@@ -604,7 +609,14 @@ def estimate_plate(frames: Callable[[], Iterable[np.ndarray]], locator: FastLoca
             near / near_weight,
             np.where(wide_weight > 1e-3, wide / wide_weight, level),
         )
-    return relative / np.median(relative)
+    relative /= np.median(relative)
+    # The map must make the spheres' fits better, not only the plate's: where the spheres' own images vary (out of
+    # the focal plane, say), the model's misfit near their edges can pass for texture.
+    checked = [frame for index, frame in enumerate(frames()) if index % PLATE_CHECK_EVERY == 0]
+    against = FastLocator(locator.config, relative)
+    even = np.median(np.concatenate([locator.locate_array(frame)[:, 6] for frame in checked]))
+    textured = np.median(np.concatenate([against.locate_array(frame)[:, 6] for frame in checked]))
+    return relative if textured < PLATE_GAIN * even else None
 
 
 @numba.njit(nogil=True, cache=True)

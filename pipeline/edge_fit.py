@@ -49,12 +49,17 @@ TRANSMITTANCE_REACH_PX = (4.0, 5.0)
 CHORD_TOLERANCE_RADII = 0.5
 """A chord longer or shorter than the circle's by more than this many R runs into an overlapping neighbour (less:
 noise, a touching neighbour's glow, or a saturated sphere, whose half-level circle is wider than R)."""
+HELD_STEPS = 4
+"""Further Gauss–Newton steps for the spheres whose start went back to its candidate (:func:`keep_apart`)."""
 SIZE_RANGE = (1.0 / 1.1**2, 1.0 / 0.9**2)
 """Bounds of q = (R / R_sphere)²: apparent radii within ±10 % of R."""
 MISFIT_FACTOR = 2.0
 MISFIT_CONTRAST = 0.1
 """A fit whose annulus residual exceeds :data:`MISFIT_FACTOR` times the frame's median, or :data:`MISFIT_CONTRAST`
 times its own contrast, is looked at for a hidden sphere."""
+HIDDEN_NOISE_FACTOR = 4.0
+"""A sphere found hidden in another's blob is kept if its annulus residual is at most this many times the frame's
+median: the pair's overlap is modelled only approximately (a product of transmittances, one brightness each)."""
 NONE = -1.0e30
 """Marks a crossing not found (NaN tests do not survive fastmath)."""
 
@@ -194,6 +199,31 @@ def chord_starts(image, xs, ys, half, radius, rounds):  # pragma: no cover - com
                         xs[m] = total / count
                     else:
                         ys[m] = total / count
+
+
+@numba.njit(nogil=True, cache=True)
+def keep_apart(xs, ys, candidate_x, candidate_y, radius):  # pragma: no cover - compiled
+    """Where the chords brought two candidates at least R/2 apart within R of each other (closer than any two
+    spheres' projections come), one was pulled onto an overlapping neighbour's image: the one moved further goes back
+    to its candidate. Returns which went back."""
+    held = np.zeros(xs.shape[0], dtype=np.bool_)
+    if xs.shape[0] < 2:
+        return held
+    starts, near = neighbours(xs, ys, radius)
+    for a in range(xs.shape[0]):
+        for i in range(starts[a], starts[a + 1]):
+            b = near[i]
+            if b < a or held[a] or held[b]:
+                continue
+            if (candidate_x[a] - candidate_x[b]) ** 2 + (candidate_y[a] - candidate_y[b]) ** 2 < (0.5 * radius) ** 2:
+                continue  # two candidates on one sphere: the duplicate is dropped after the fit
+            moved_a = (xs[a] - candidate_x[a]) ** 2 + (ys[a] - candidate_y[a]) ** 2
+            moved_b = (xs[b] - candidate_x[b]) ** 2 + (ys[b] - candidate_y[b]) ** 2
+            back = a if moved_a > moved_b else b
+            xs[back] = candidate_x[back]
+            ys[back] = candidate_y[back]
+            held[back] = True
+    return held
 
 
 @numba.njit(nogil=True, cache=True)
@@ -786,7 +816,9 @@ def refine(image, plate_map, xs, ys, plate, top, radius, transparency, slope, st
     it moved more than R/2 from its start; of two fits closer than R (two starts on one sphere), the one with the
     larger ``ep`` is dropped."""
     half = 0.5 * (plate + top)
+    candidate_x, candidate_y = xs.copy(), ys.copy()
     chord_starts(image, xs, ys, half, radius, 2)
+    held = keep_apart(xs, ys, candidate_x, candidate_y, radius)
     cap_x, cap_y = border_caps(image, xs, ys, half, radius)
     count = xs.shape[0] + cap_x.shape[0]
     if count == 0:
@@ -804,6 +836,26 @@ def refine(image, plate_map, xs, ys, plate, top, radius, transparency, slope, st
     fit_edges(
         image, plate_map, x, y, peak, plates, sizes, fit_size, transparency, slope, radius, steps, everyone, ep, noise
     )
+    if held.any():
+        # Those starts may lie a few pixels off, and steps are clipped to 1 px.
+        slow = np.concatenate((held, np.zeros(cap_x.shape[0], dtype=np.bool_)))
+        fit_edges(
+            image,
+            plate_map,
+            x,
+            y,
+            peak,
+            plates,
+            sizes,
+            fit_size,
+            transparency,
+            slope,
+            radius,
+            HELD_STEPS,
+            slow,
+            ep,
+            noise,
+        )
     keep = _converged(x, y, peak, plates, ep, start_x, start_y, radius)
     hidden_x, hidden_y = overlap_starts(image, plate_map, x, y, peak, plates, sizes, noise, keep, radius, transparency)
     if hidden_x.shape[0]:
@@ -836,7 +888,7 @@ def refine(image, plate_map, xs, ys, plate, top, radius, transparency, slope, st
         # hidden); a start sent into a gap by light from elsewhere (a cap at the frame's edge, say) does not.
         # Its middle must be bright, too: a fit that settles in a gap between spheres can match their edges.
         for m in range(count, count + extra):
-            keep[m] = keep[m] and noise[m] <= MISFIT_FACTOR * typical_noise and ep[m] <= 3.0 * typical_ep
+            keep[m] = keep[m] and noise[m] <= HIDDEN_NOISE_FACTOR * typical_noise and ep[m] <= 3.0 * typical_ep
             keep[m] = keep[m] and disc_mean(image, x[m], y[m], 0.5 * radius) > plates[m] + 0.75 * (peak[m] - plates[m])
     kept = np.flatnonzero(keep)
     if kept.shape[0] > 1:

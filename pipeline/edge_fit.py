@@ -715,6 +715,21 @@ def separation_kernel(radius_px: int) -> np.ndarray:
 
 
 @numba.njit(nogil=True, cache=True)
+def drop_duplicates(x, y, ep, keep, radius):  # pragma: no cover - compiled
+    """Of two kept centres closer than ``radius`` (two starts on one sphere), unmark the one with the larger ``ep``
+    in ``keep``."""
+    kept = np.flatnonzero(keep)
+    if kept.shape[0] < 2:
+        return
+    starts, near = neighbours(x[kept], y[kept], radius)
+    for a in range(kept.shape[0]):
+        for i in range(starts[a], starts[a + 1]):
+            b = near[i]
+            if keep[kept[a]] and keep[kept[b]]:
+                keep[kept[b] if ep[kept[b]] >= ep[kept[a]] else kept[a]] = False
+
+
+@numba.njit(nogil=True, cache=True)
 def _converged(x, y, peak, plates, ep, start_x, start_y, radius):  # pragma: no cover - compiled
     """Fits that are finite, not singular, brighter than their plate and within R/2 of their start."""
     keep = np.empty(x.shape[0], dtype=np.bool_)
@@ -890,16 +905,8 @@ def refine(image, plate_map, xs, ys, plate, top, radius, transparency, slope, st
         for m in range(count, count + extra):
             keep[m] = keep[m] and noise[m] <= HIDDEN_NOISE_FACTOR * typical_noise and ep[m] <= 3.0 * typical_ep
             keep[m] = keep[m] and disc_mean(image, x[m], y[m], 0.5 * radius) > plates[m] + 0.75 * (peak[m] - plates[m])
+    drop_duplicates(x, y, ep, keep, radius)
     kept = np.flatnonzero(keep)
-    if kept.shape[0] > 1:
-        starts, near = neighbours(x[kept], y[kept], radius)
-        for a in range(kept.shape[0]):
-            for i in range(starts[a], starts[a + 1]):
-                b = near[i]
-                if keep[kept[a]] and keep[kept[b]]:
-                    loser = kept[b] if ep[kept[b]] >= ep[kept[a]] else kept[a]
-                    keep[loser] = False
-        kept = np.flatnonzero(keep)
     size, ecc = moments(image, x[kept], y[kept], plates[kept], radius)
     table = np.empty((kept.shape[0], 7))
     rows = 0
@@ -999,6 +1006,7 @@ __all__ = [
     "border_caps",
     "chord_starts",
     "disc_mean",
+    "drop_duplicates",
     "fit_edges",
     "levels",
     "moments",

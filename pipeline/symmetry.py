@@ -30,7 +30,17 @@ import cv2
 import numba
 import numpy as np
 
-from pipeline.edge_fit import disc_mean, levels, moments, neighbours, peaks, separation_kernel, shrink, shrink_factor
+from pipeline.edge_fit import (
+    disc_mean,
+    drop_duplicates,
+    levels,
+    moments,
+    neighbours,
+    peaks,
+    separation_kernel,
+    shrink,
+    shrink_factor,
+)
 
 MASK_MARGIN_PX = 2.0
 """Both estimators look at the pixels within R + this of the centre."""
@@ -341,15 +351,8 @@ def _table(image, x, y, start_x, start_y, mass, ep, plate, radius):  # pragma: n
     for m in range(count):
         finite = np.isfinite(x[m]) and np.isfinite(y[m]) and np.isfinite(ep[m]) and np.isfinite(mass[m])
         keep[m] = finite and (x[m] - start_x[m]) ** 2 + (y[m] - start_y[m]) ** 2 < (0.5 * radius) ** 2
+    drop_duplicates(x, y, ep, keep, radius)
     kept = np.flatnonzero(keep)
-    if kept.shape[0] > 1:
-        starts, near = neighbours(x[kept], y[kept], radius)
-        for a in range(kept.shape[0]):
-            for i in range(starts[a], starts[a + 1]):
-                b = near[i]
-                if keep[kept[a]] and keep[kept[b]]:
-                    keep[kept[b] if ep[kept[b]] >= ep[kept[a]] else kept[a]] = False
-        kept = np.flatnonzero(keep)
     plates = np.full(kept.shape[0], plate)
     size, ecc = moments(image, x[kept], y[kept], plates, radius)
     table = np.empty((kept.shape[0], 7))

@@ -529,7 +529,7 @@ PLATE_EXCESS = 2.0
 """The plate is taken as textured when its per-pixel levels scatter this many times more than their noise gives
 (the texture's variance as large as the noise's). Measured a diameter from the frame's edge over 84 frames: an
 untextured plate gives 0.001–0.43 (the paper window at φ = 0.60–0.80, the small cell's at 0.50 and at 0.72 with
-uneven light divided out), the scenes' ``background`` 6.2–6.5."""
+uneven light divided out) and 1.49 out of the focal plane (``fit_size``), the scenes' ``background`` 6.1–6.5."""
 
 
 def estimate_plate(frames: Callable[[], Iterable[np.ndarray]], locator: FastLocator) -> np.ndarray | None:

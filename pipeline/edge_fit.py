@@ -15,7 +15,9 @@ whole frame, and all the work is in compiled loops over them:
    likewise along columns for y; where the frame's edge or a touching neighbour hides one crossing, or an
    overlapping one moves it (the chord is not 2√(R² − d²) long), the crossing nearer the start and the known
    half-length √(R² − d²) give the centre. After two rounds the start lies a median 0.06 px from the centre
-   (paper window, φ = 0.72). Caps of spheres whose centre lies beyond the frame's edge are added from the runs of
+   (paper window, φ = 0.72). Where the chords bring two candidates within R of each other, one was pulled onto an
+   overlapping neighbour's image: it goes back to its candidate and gets :data:`HELD_STEPS` more steps
+   (:func:`keep_apart`). Caps of spheres whose centre lies beyond the frame's edge are added from the runs of
    bright pixels along the edge (:func:`border_caps`).
 3. **Fit.** Pixels are modelled as μ = A − (A − B) T with T = Π_m (1 − α_m) the plate's transmittance through
    every sphere m near the pixel (for the ideal disk, whose brightness is its opacity, this composite does not depend
@@ -23,7 +25,8 @@ whole frame, and all the work is in compiled loops over them:
    axis, to second order: α = I + (I″ + I′/r)/24), tabulated in r². Each Gauss–Newton step gathers every sphere's
    annulus and its neighbours' transmittance over it at their centres before the step (block Jacobi), then solves
    the normal equations of its centre, its peak A and its local plate level B (which absorbs slow illumination
-   gradients) — and, with ``fit_size``, of its apparent radius. Steps are clipped to 1 px.
+   gradients; over a textured plate, B scales the plate map m(x, y) of :func:`pipeline.detect.estimate_plate`, and
+   μ = A − (A − B m) T) — and, with ``fit_size``, of its apparent radius. Steps are clipped to 1 px.
 4. **Hidden spheres.** A sphere whose projection overlaps another's beyond what the candidates separate leaves light
    the fit cannot explain; :func:`overlap_starts` turns it into a start, and it and the spheres it reaches are
    fitted again.

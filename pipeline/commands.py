@@ -116,7 +116,7 @@ def _add_detect_arguments(parser: argparse.ArgumentParser) -> None:
         choices=("fast", "accurate", "centroid", "radial-symmetry"),
         help="fast: the ideal particle fitted on each sphere's edge (hundreds of frames/s); accurate: the whole "
         "frame's model jointly; centroid, radial-symmetry: model-free centres of radially symmetric images (for "
-        "looks other than a bright disk, e.g. a specular sphere's highlight ring; give --diameter-px) "
+        "looks other than a bright disk, e.g. a specular sphere's highlight ring; they need --diameter-px) "
         "(default: the configuration's, fast)",
     )
     parser.add_argument(
@@ -166,6 +166,12 @@ def _run_detect(args: argparse.Namespace) -> int:
         if movie.colour and not args.quiet:
             print(f"note: {args.movie} is in colour; frames are converted to grey", file=sys.stderr)
         estimated = config.diameter_px == 0
+        if estimated and config.method in ("centroid", "radial-symmetry"):
+            raise InputError(
+                "--diameter-px",
+                f"is needed with --method {config.method} (D would be estimated by fitting the bright-disk look, "
+                "which this method does not assume)",
+            )
         if estimated:
             config = dataclasses.replace(config, diameter_px=_estimated_diameter(args.movie, movie.selection, config))
             if not args.quiet:

@@ -77,9 +77,20 @@ def test_radial_symmetry_reaches_the_cramer_rao_bound_on_the_specular_look(specu
 def test_detect_runs_a_model_free_method(movie, tmp_path):
     _, avi = movie
     out = tmp_path / "run.h5"
-    assert main(["detect", str(avi), "-o", str(out), "--frames", "0:2", "--method", "radial-symmetry", "--quiet"]) == 0
+    arguments = ["--frames", "0:2", "--method", "radial-symmetry", "--diameter-px", "40.65", "--quiet"]
+    assert main(["detect", str(avi), "-o", str(out), *arguments]) == 0
     run = open_run(out)
     assert run.attrs["detect_method"] == "radial-symmetry"
     detections = run.table("detections")
     assert sorted(detections.frame.unique()) == [0, 1] and np.isfinite(detections.to_numpy()).all()
     assert detections.groupby("frame").size().between(100, 250).all()
+
+
+def test_a_model_free_method_without_d_exits_2_and_writes_nothing(movie, tmp_path, capsys):
+    """D is estimated by fitting the disk look, so the methods for other looks ask for it instead of guessing."""
+    _, avi = movie
+    out = tmp_path / "run.h5"
+    assert main(["detect", str(avi), "-o", str(out), "--method", "centroid", "--quiet"]) == 2
+    message = capsys.readouterr().err.strip().splitlines()
+    assert len(message) == 1 and "--diameter-px" in message[0] and "centroid" in message[0]
+    assert not out.exists()

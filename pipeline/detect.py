@@ -49,7 +49,7 @@ from scipy.spatial import cKDTree
 from scipy.stats import f as f_distribution
 
 from pipeline.config import bounded
-from pipeline.edge_fit import EdgeFitLocator, transmittance
+from pipeline.edge_fit import EdgeFitLocator, opacity_tables, transmittance
 from pipeline.particle_model import TAIL, Look, build_templates, composite, lerp, phase_of, row_spans, solid_spans
 from pipeline.symmetry import SymmetryLocator
 
@@ -440,6 +440,10 @@ quadratic vignetting is a cubic."""
 ILLUMINATION_MIN_SPHERES = 30
 ILLUMINATION_SIGNIFICANCE = 1e-3
 """The chance, below which the polynomial's better fit than a constant is taken as uneven light (F test)."""
+ILLUMINATION_PLATE_SLOPE = 0.5
+ILLUMINATION_MIN_PLATE_PX = 1000
+PLATE_BARE = 0.99
+"""A pixel whose transmittance through the spheres found exceeds this shows the plate alone."""
 
 
 def estimate_illumination(frame: np.ndarray, locator: Locator) -> np.ndarray | None:
@@ -449,7 +453,10 @@ def estimate_illumination(frame: np.ndarray, locator: Locator) -> np.ndarray | N
     Every sphere's fitted signal A − B is proportional to the light that falls on it; a cubic polynomial in x and y is
     fitted to the signals of the spheres at least D/2 inside the frame by least squares, once more without those
     3 standard deviations off, and kept if it fits them significantly better than a constant
-    (:data:`ILLUMINATION_SIGNIFICANCE`). Needs :data:`ILLUMINATION_MIN_SPHERES` spheres.
+    (:data:`ILLUMINATION_SIGNIFICANCE`) and if the plate between the spheres follows it: the regression of the bare
+    plate's pixels (transmittance above :data:`PLATE_BARE`) on L must have a relative slope above
+    :data:`ILLUMINATION_PLATE_SLOPE` (real light gives 1; the spheres' brightness following their height, 0).
+    Needs :data:`ILLUMINATION_MIN_SPHERES` spheres; the plate test needs :data:`ILLUMINATION_MIN_PLATE_PX` bare pixels.
     """
     table = locator.locate_array(frame)
     height, width = frame.shape
@@ -488,6 +495,16 @@ def estimate_illumination(frame: np.ndarray, locator: Locator) -> np.ndarray | N
     light /= light.mean()
     if not np.all(light > 0.05):
         return None
+    # Light falls on the plate too; a brightness that follows the spheres alone (their heights, out of the focal
+    # plane) leaves the plate flat.
+    radius_px, width_px = 0.5 * locator.config.diameter_px, locator.config.edge_width_px
+    bare = transmittance(frame.shape, table[:, 0], table[:, 1], opacity_tables(radius_px, width_px)[0], radius_px)
+    plate = bare > PLATE_BARE
+    if plate.sum() >= ILLUMINATION_MIN_PLATE_PX:
+        seen, expected = frame[plate].astype(np.float64), light[plate]
+        slope = np.cov(expected, seen)[0, 1] / np.var(expected, ddof=1) / seen.mean()
+        if not slope > ILLUMINATION_PLATE_SLOPE:
+            return None
     return light.astype(np.float32)
 
 

@@ -128,6 +128,17 @@ def test_uneven_light_is_fitted_and_divided_out():
     )
 
 
+def test_a_brightness_that_follows_the_heights_is_not_taken_for_light():
+    """Out of the focal plane the spheres' brightness follows their height, which a cubic in x and y can fit beyond
+    chance (it does on this frame); the plate between them stays flat, so no flat field is applied."""
+    scene = small_scene("particles.phi=0.72", "run.frames=1", "effects.out_of_plane=true")
+    camera = Camera(scene)
+    _, inputs = frame_inputs(simulate(scene).truth, scene)
+    image = camera.digitize(camera.expected(inputs[0]), 0)
+    locator = make_locator(config(method="fast", diameter_px=scene.diameter_px))
+    assert estimate_illumination(image, locator) is None
+
+
 @pytest.fixture(scope="module")
 def textured():
     """48 frames of the small cell's window at φ = 0.72 on the sand-blasted plate (``background``), with the CRLB of

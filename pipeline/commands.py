@@ -18,9 +18,11 @@ from pipeline.cli import Command, output_path
 from pipeline.config import build, merge, parse_overrides, read_toml, to_mapping, to_toml
 from pipeline.detect import (
     COLUMNS,
+    DISK_LOOK_MIN_BRIGHT,
     DetectConfig,
     FastLocator,
     FlatFielded,
+    bright_share,
     estimate_diameter,
     estimate_illumination,
     estimate_plate,
@@ -190,6 +192,15 @@ def _run_detect(args: argparse.Namespace) -> int:
                     f"frame {start}; frames are divided by it (--set flat_field=false to keep them)",
                     file=sys.stderr,
                 )
+        if config.method in ("fast", "accurate") and not args.quiet:
+            share = _bright_share(args.movie, movie.selection, locator)
+            if share < DISK_LOOK_MIN_BRIGHT:
+                print(
+                    f"note: only {share:.0%} of the disks found in frame {start} is bright; the spheres may not look "
+                    f"like the bright disks --method {config.method} fits (a specular highlight, a gaussian spot): "
+                    "try --method radial-symmetry",
+                    file=sys.stderr,
+                )
         plate = None
         if config.plate_map and config.method == "fast":
             plate, sampled = _estimated_plate(args.movie, movie.selection, len(movie), locator)
@@ -278,6 +289,16 @@ def _estimated_illumination(path: str, selection: Selection, locator: Any) -> np
         for _, frame in first:
             return estimate_illumination(frame, locator)
     return None
+
+
+def _bright_share(path: str, selection: Selection, locator: Any) -> float:
+    """:func:`pipeline.detect.bright_share` of the first selected frame (NaN without one)."""
+    with open_movie(path, dataclasses.replace(selection, stop=selection.start + 1)) as first:
+        for _, frame in first:
+            image = locator.flat(frame) if isinstance(locator, FlatFielded) else frame
+            inner = locator.locator if isinstance(locator, FlatFielded) else locator
+            return bright_share(image, inner.locate_array(image), locator.config.diameter_px)
+    return float("nan")
 
 
 PLATE_FRAMES = 100

@@ -681,6 +681,28 @@ def _plate_levels(sums: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, np.n
     return spheres, plate, math.sqrt(variance), weight
 
 
+DISK_LOOK_MIN_BRIGHT = 0.5
+"""Below this bright share of the disks found, the spheres do not look like the bright disks the fits assume."""
+
+
+def bright_share(frame: np.ndarray, table: np.ndarray, diameter_px: float) -> float:
+    """The share of the pixels within D/2 of the centres found (rows of :data:`COLUMNS`) that are brighter than
+    halfway between the frame's plate and sphere levels (its 5th and 99.5th percentiles): about 0.9 for the bright
+    disks the ideal-particle fits assume, far less for a specular sphere's highlight ring or a gaussian spot; NaN
+    without a sphere."""
+    height, width = frame.shape
+    covered = np.zeros((height, width), dtype=np.uint8)
+    shift = 4  # cv2.circle's fixed-point bits: centres and radius to 1/16 px
+    for x, y in table[:, :2]:
+        centre = (round(x * 2**shift), round(y * 2**shift))
+        cv2.circle(covered, centre, round(0.5 * diameter_px * 2**shift), 1, thickness=-1, shift=shift)
+    inside = covered > 0
+    if not inside.any():
+        return float("nan")
+    low, high = np.percentile(frame, [5.0, 99.5])
+    return float(np.mean(frame[inside] > 0.5 * (low + high)))
+
+
 def _vertex(image: np.ndarray, rows: np.ndarray, cols: np.ndarray, axis: int) -> np.ndarray:
     """Offset of the vertex of the parabola through a maximum and its two neighbours along ``axis`` (±0.5 px)."""
     height, width = image.shape

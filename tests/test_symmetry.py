@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from pipeline.cli import main
-from pipeline.detect import COLUMNS, make_locator
+from pipeline.detect import COLUMNS, DISK_LOOK_MIN_BRIGHT, bright_share, make_locator
 from pipeline.store import open_run
 from synthetic.render import Camera, FrameInput
 from tests.conftest import small_scene
@@ -94,3 +94,13 @@ def test_a_model_free_method_without_d_exits_2_and_writes_nothing(movie, tmp_pat
     message = capsys.readouterr().err.strip().splitlines()
     assert len(message) == 1 and "--diameter-px" in message[0] and "centroid" in message[0]
     assert not out.exists()
+
+
+def test_the_bright_share_tells_the_disk_look_from_the_specular_one(rendered, specular_frames):  # noqa: F811
+    """Within D/2 of the centres the fast fit finds, 0.95 of the pixels are bright on the disk look, 0.15 on the
+    specular one (its highlight ring), so ``grainpipe detect`` can suggest the model-free method."""
+    _, frames = rendered
+    locator = make_locator(config(method="fast", diameter_px=40.65))
+    disk = bright_share(frames[0][0], locator.locate_array(frames[0][0]), 40.65)
+    specular = bright_share(specular_frames[0][0], locator.locate_array(specular_frames[0][0]), 40.65)
+    assert disk > 0.85 and specular < DISK_LOOK_MIN_BRIGHT < disk, (disk, specular)

@@ -174,8 +174,9 @@ def _run_detect(args: argparse.Namespace) -> int:
                 f"is needed with --method {config.method} (D would be estimated by fitting the bright-disk look, "
                 "which this method does not assume)",
             )
+        first = _FirstFrame(args.movie, movie.selection)
         if estimated:
-            config = dataclasses.replace(config, diameter_px=_estimated_diameter(args.movie, movie.selection, config))
+            config = dataclasses.replace(config, diameter_px=_estimated_diameter(first, config))
             if not args.quiet:
                 print(
                     f"note: D = {config.diameter_px:.2f} px, estimated from frame {start} "
@@ -183,7 +184,9 @@ def _run_detect(args: argparse.Namespace) -> int:
                     file=sys.stderr,
                 )
         locator = make_locator(config)
-        light = _estimated_illumination(args.movie, movie.selection, locator) if config.flat_field else None
+        light = None
+        if config.flat_field and first.frame() is not None:
+            light = estimate_illumination(first.frame(), locator)
         if light is not None:
             locator = FlatFielded(locator, light)
             if not args.quiet:
@@ -193,7 +196,7 @@ def _run_detect(args: argparse.Namespace) -> int:
                     file=sys.stderr,
                 )
         if config.method in ("fast", "accurate") and not args.quiet:
-            share = _bright_share(args.movie, movie.selection, locator)
+            share = _bright_share(first.frame(), locator)
             if share < DISK_LOOK_MIN_BRIGHT:
                 print(
                     f"note: only {share:.0%} of the disks found in frame {start} is bright; the spheres may not look "
@@ -283,22 +286,39 @@ def _detections_chunk(indices: list[np.ndarray], found: list[np.ndarray]) -> pd.
     return chunk
 
 
-def _estimated_illumination(path: str, selection: Selection, locator: Any) -> np.ndarray | None:
-    """The illumination of the first selected frame and region (:func:`pipeline.detect.estimate_illumination`)."""
-    with open_movie(path, dataclasses.replace(selection, stop=selection.start + 1)) as first:
-        for _, frame in first:
-            return estimate_illumination(frame, locator)
-    return None
+class _FirstFrame:
+    """The first selected frame of a movie, read once when first asked for (None if the selection holds none); the
+    estimates of D, of the illumination and of the spheres' look all start from it."""
+
+    def __init__(self, path: str, selection: Selection) -> None:
+        self.path, self.selection = path, selection
+        self._read = False
+        self._frame: np.ndarray | None = None
+
+    def frame(self) -> np.ndarray | None:
+        if not self._read:
+            with open_movie(self.path, dataclasses.replace(self.selection, stop=self.selection.start + 1)) as movie:
+                for _, frame in movie:
+                    self._frame = frame
+            self._read = True
+        return self._frame
 
 
-def _bright_share(path: str, selection: Selection, locator: Any) -> float:
-    """:func:`pipeline.detect.bright_share` of the first selected frame (NaN without one)."""
-    with open_movie(path, dataclasses.replace(selection, stop=selection.start + 1)) as first:
-        for _, frame in first:
-            image = locator.flat(frame) if isinstance(locator, FlatFielded) else frame
-            inner = locator.locator if isinstance(locator, FlatFielded) else locator
-            return bright_share(image, inner.locate_array(image), locator.config.diameter_px)
-    return float("nan")
+def _unwrapped(locator: Any) -> tuple[Any, Any]:
+    """(frame → the frame as the locator fits it, the locator that fits it): a flat-fielded locator's division and
+    inner locator, else the identity and the locator."""
+    if isinstance(locator, FlatFielded):
+        return locator.flat, locator.locator
+    return (lambda frame: frame), locator
+
+
+def _bright_share(frame: np.ndarray | None, locator: Any) -> float:
+    """:func:`pipeline.detect.bright_share` of the first frame (NaN without one)."""
+    if frame is None:
+        return float("nan")
+    prepare, inner = _unwrapped(locator)
+    image = prepare(frame)
+    return bright_share(image, inner.locate_array(image), locator.config.diameter_px)
 
 
 PLATE_FRAMES = 100
@@ -310,7 +330,7 @@ def _estimated_plate(path: str, selection: Selection, frames: int, locator: Any)
     (:func:`pipeline.detect.estimate_plate`), on frames divided by the illumination first if ``locator`` does, and
     the number of frames used. A movie that breaks stops the sampling there (the detection reports the break)."""
     step = max(1, frames // PLATE_FRAMES)
-    flat, inner = (locator.flat, locator.locator) if isinstance(locator, FlatFielded) else (None, locator)
+    prepare, inner = _unwrapped(locator)
     stop = min(selection.start + step * PLATE_FRAMES, selection.start + frames)
     used = [0]
 
@@ -321,23 +341,23 @@ def _estimated_plate(path: str, selection: Selection, frames: int, locator: Any)
                 for index, frame in movie:
                     if (index - selection.start) % step == 0:
                         used[0] += 1
-                        yield flat(frame) if flat is not None else frame
+                        yield prepare(frame)
             except MovieBroken:
                 return
 
     return estimate_plate(sampled, inner), used[0]
 
 
-def _estimated_diameter(path: str, selection: Selection, config: DetectConfig) -> float:
+def _estimated_diameter(first: _FirstFrame, config: DetectConfig) -> float:
     """D in px fitted to the first selected frame and region of a movie (:func:`pipeline.detect.estimate_diameter`)."""
-    start = selection.start
-    with open_movie(path, dataclasses.replace(selection, stop=start + 1)) as first:
-        for index, frame in first:
-            try:
-                return estimate_diameter(frame, config)
-            except ValueError as error:
-                raise InputError(path, f"frame {index}: cannot estimate D ({error}); give --diameter-px") from None
-    raise InputError(path, f"frame {start}: cannot estimate D (no frame); give --diameter-px")
+    start = first.selection.start
+    frame = first.frame()
+    if frame is None:
+        raise InputError(first.path, f"frame {start}: cannot estimate D (no frame); give --diameter-px")
+    try:
+        return estimate_diameter(frame, config)
+    except ValueError as error:
+        raise InputError(first.path, f"frame {start}: cannot estimate D ({error}); give --diameter-px") from None
 
 
 def _add_link_arguments(parser: argparse.ArgumentParser) -> None:

@@ -105,6 +105,13 @@ def profile_noise(image, cx, cy, radius):  # pragma: no cover - compiled
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
+def _mask_weight(x, y, cx, cy, mask):  # pragma: no cover - compiled
+    """The estimators' anti-aliased disk mask of radius ``mask`` about (cx, cy) at pixel (x, y): 1 inside, 0 beyond
+    half a pixel outside, linear between."""
+    return min(max(mask + 0.5 - math.sqrt((x - cx) ** 2 + (y - cy) ** 2), 0.0), 1.0)
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
 def _own(px, py, cx, cy, m, others_x, others_y, starts, near):  # pragma: no cover - compiled
     """Whether (px, py) lies at least as near to (cx, cy) as to each neighbour of sphere m (its Voronoi cell)."""
     here = (px - cx) ** 2 + (py - cy) ** 2
@@ -116,15 +123,14 @@ def _own(px, py, cx, cy, m, others_x, others_y, starts, near):  # pragma: no cov
 
 
 @numba.njit(nogil=True, cache=True)
-def iterative_centroid(image, xs, ys, plate, radius, others_x, others_y, starts, near):  # pragma: no cover
-    """Centroids (x, y), their mass Σ w (I − B)⁺ and their standard errors (module docstring), moved in place in
-    ``xs``, ``ys``; a centroid whose window holds no light gets NaN. Pixels nearer to a neighbour (at
+def iterative_centroid(image, xs, ys, plate, radius, others_x, others_y, starts, near, with_ep):  # pragma: no cover
+    """Centroids (x, y), moved in place in ``xs``, ``ys``, and, with ``with_ep``, their standard errors (module
+    docstring; NaN otherwise); a centroid whose window holds no light gets NaN. Pixels nearer to a neighbour (at
     ``others_x``, ``others_y``; the CSR lists ``starts``, ``near``) than to the centre are left out."""
     height, width = image.shape
     mask = radius + MASK_MARGIN_PX
     reach = mask + 0.5
     count = xs.shape[0]
-    mass = np.full(count, np.nan)
     ep = np.full(count, np.nan)
     for m in range(count):
         cx = xs[m]
@@ -134,7 +140,7 @@ def iterative_centroid(image, xs, ys, plate, radius, others_x, others_y, starts,
             total = sx = sy = 0.0
             for y in range(max(0, math.ceil(cy - reach)), min(height - 1, math.floor(cy + reach)) + 1):
                 for x in range(max(0, math.ceil(cx - reach)), min(width - 1, math.floor(cx + reach)) + 1):
-                    w = min(max(mask + 0.5 - math.sqrt((x - cx) ** 2 + (y - cy) ** 2), 0.0), 1.0)
+                    w = _mask_weight(x, y, cx, cy, mask)
                     if w > 0.0 and not _own(x, y, cx, cy, m, others_x, others_y, starts, near):
                         continue
                     light = max(image[y, x] - plate, 0.0) * w
@@ -154,20 +160,20 @@ def iterative_centroid(image, xs, ys, plate, radius, others_x, others_y, starts,
             xs[m] = np.nan
             ys[m] = np.nan
             continue
+        xs[m] = cx
+        ys[m] = cy
+        if not with_ep:
+            continue
         # ∂c_x/∂I_p = w_p (x_p − c_x) / Σ w (I − B) for the pixels above the plate.
         gx = gy = 0.0
         for y in range(max(0, math.ceil(cy - reach)), min(height - 1, math.floor(cy + reach)) + 1):
             for x in range(max(0, math.ceil(cx - reach)), min(width - 1, math.floor(cx + reach)) + 1):
-                w = min(max(mask + 0.5 - math.sqrt((x - cx) ** 2 + (y - cy) ** 2), 0.0), 1.0)
+                w = _mask_weight(x, y, cx, cy, mask)
                 if image[y, x] > plate and _own(x, y, cx, cy, m, others_x, others_y, starts, near):
                     gx += (w * (x - cx)) ** 2
                     gy += (w * (y - cy)) ** 2
-        sigma = profile_noise(image, cx, cy, radius)
-        xs[m] = cx
-        ys[m] = cy
-        mass[m] = total
-        ep[m] = sigma * math.sqrt(0.5 * (gx + gy)) / total
-    return mass, ep
+        ep[m] = profile_noise(image, cx, cy, radius) * math.sqrt(0.5 * (gx + gy)) / total
+    return ep
 
 
 @numba.njit(nogil=True, cache=True)
@@ -338,7 +344,7 @@ def window_mass(image, xs, ys, plate, radius, starts, near):  # pragma: no cover
         cy = ys[m]
         for y in range(max(0, math.ceil(cy - reach)), min(height - 1, math.floor(cy + reach)) + 1):
             for x in range(max(0, math.ceil(cx - reach)), min(width - 1, math.floor(cx + reach)) + 1):
-                w = min(max(mask + 0.5 - math.sqrt((x - cx) ** 2 + (y - cy) ** 2), 0.0), 1.0)
+                w = _mask_weight(x, y, cx, cy, mask)
                 if w > 0.0 and _own(x, y, cx, cy, m, xs, ys, starts, near):
                     mass[m] += max(image[y, x] - plate, 0.0) * w
     return mass
@@ -434,11 +440,10 @@ class SymmetryLocator:
             x[lost], y[lost] = start_x[lost], start_y[lost]
             others_x, others_y = x.copy(), y.copy()
             if self.method == "centroid":
-                mass, ep = iterative_centroid(frame, x, y, plate, self.radius, others_x, others_y, starts, near)
+                ep = iterative_centroid(frame, x, y, plate, self.radius, others_x, others_y, starts, near, final)
             else:
                 ep = radial_symmetry(frame, x, y, self.radius, others_x, others_y, starts, near, final)
-        if self.method != "centroid":
-            mass = window_mass(frame, x, y, plate, self.radius, starts, near)
+        mass = window_mass(frame, x, y, plate, self.radius, starts, near)
         return _table(frame, x, y, start_x, start_y, mass, ep, plate, self.radius)
 
 

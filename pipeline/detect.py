@@ -50,7 +50,7 @@ from scipy.stats import f as f_distribution
 
 from pipeline.config import bounded
 from pipeline.edge_fit import EdgeFitLocator, opacity_tables, transmittance
-from pipeline.particle_model import TAIL, Look, build_templates, composite, lerp, phase_of, row_spans, solid_spans
+from pipeline.particle_model import TAIL, Look, build_templates, composite, lerp, phase_of, row_spans
 from pipeline.symmetry import SymmetryLocator
 
 COLUMNS = ("x", "y", "mass", "size", "ecc", "signal", "ep")
@@ -182,7 +182,6 @@ class JointFitLocator:
         self.dadx = self.templates.dadx[None]
         self.dady = self.templates.dady[None]
         self.spans = row_spans(np.abs(alpha) > tail)
-        self.solid = solid_spans(alpha >= np.float32(1.0 - TAIL))
         radius = max(1, round(config.separation_diameters * config.diameter_px / 2.0))
         self.peak_kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
 
@@ -236,7 +235,6 @@ class JointFitLocator:
             self.templates.phases,
             self.templates.centre,
             self.spans,
-            self.solid,
         )
         return image
 

@@ -166,51 +166,80 @@ def lerp(table, k, b, a, row, col, w00, w01, w10, w11):  # pragma: no cover - co
     )
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True)
-def composite(out, xs, ys, amps, kinds, f, alpha, opaque, same, phases, centre, spans, solid):  # pragma: no cover
-    """Composite spheres into ``out`` in the given order: out ← out (1 − α) + A f (α = 0 when not opaque; f is
-    not read when ``same``, f = α). Where ``same`` and a row's ``solid`` columns [lo, hi) have α = 1 at every
-    phase, the pixel is simply A."""
+@numba.njit(nogil=True, cache=True, fastmath=True, inline="always")
+def _phase_weights(x, y, phases):  # pragma: no cover - compiled
+    """Pixel, phase indices and the four bilinear weights (float32) of a centre (x, y)."""
+    ix, a, tx = phase_of(x, phases)
+    iy, b, ty = phase_of(y, phases)
+    # Single precision inside the patch loop lets LLVM vectorize it; positions stay double precision.
+    w00 = np.float32((1.0 - ty) * (1.0 - tx))
+    w01 = np.float32((1.0 - ty) * tx)
+    w10 = np.float32(ty * (1.0 - tx))
+    w11 = np.float32(ty * tx)
+    return ix, iy, a, b, w00, w01, w10, w11
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True, error_model="numpy")
+def _composite_opaque(out, xs, ys, amps, kinds, alpha, phases, centre, spans):  # pragma: no cover - compiled
+    """out ← out (1 − α) + A α for each sphere in turn (the disk look: f = α)."""
     height, width = out.shape
-    size = f.shape[-1]
+    one = np.float32(1.0)
     for n in range(xs.shape[0]):
-        ix, a, tx = phase_of(xs[n], phases)
-        iy, b, ty = phase_of(ys[n], phases)
-        # Single precision inside the patch loop lets LLVM vectorize it; positions stay double precision.
-        w00 = np.float32((1.0 - ty) * (1.0 - tx))
-        w01 = np.float32((1.0 - ty) * tx)
-        w10 = np.float32(ty * (1.0 - tx))
-        w11 = np.float32(ty * tx)
-        one = np.float32(1.0)
+        ix, iy, a, b, w00, w01, w10, w11 = _phase_weights(xs[n], ys[n], phases)
         k = kinds[n]
         amp = np.float32(amps[n])
-        top = iy - centre
-        left = ix - centre
-        for row in range(size):
+        top, left = iy - centre, ix - centre
+        for row in range(alpha.shape[-2]):
             y = top + row
             if y < 0 or y >= height:
                 continue
-            lo = max(spans[row, 0], -left)
-            hi = min(spans[row, 1], width - left)
-            if same:
-                inner_lo = min(max(solid[row, 0], lo), hi)
-                inner_hi = max(min(solid[row, 1], hi), inner_lo)
-                for col in range(lo, inner_lo):
-                    cover = lerp(alpha, k, b, a, row, col, w00, w01, w10, w11)
-                    out[y, left + col] = out[y, left + col] * (one - cover) + amp * cover
-                for col in range(inner_lo, inner_hi):
-                    out[y, left + col] = amp
-                for col in range(inner_hi, hi):
-                    cover = lerp(alpha, k, b, a, row, col, w00, w01, w10, w11)
-                    out[y, left + col] = out[y, left + col] * (one - cover) + amp * cover
+            lo, hi = max(spans[row, 0], -left), min(spans[row, 1], width - left)
+            line = out[y, left + lo : left + hi]
+            a00, a01 = alpha[k, b, a, row, lo:hi], alpha[k, b, a + 1, row, lo:hi]
+            a10, a11 = alpha[k, b + 1, a, row, lo:hi], alpha[k, b + 1, a + 1, row, lo:hi]
+            for col in range(hi - lo):
+                cover = w00 * a00[col] + w01 * a01[col] + w10 * a10[col] + w11 * a11[col]
+                line[col] = line[col] * (one - cover) + amp * cover
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True, error_model="numpy")
+def _composite_painted(out, xs, ys, amps, kinds, f, alpha, opaque, phases, centre, spans):  # pragma: no cover
+    """out ← out (1 − α) + A f for each sphere in turn (α = 0 when not ``opaque``)."""
+    height, width = out.shape
+    one = np.float32(1.0)
+    for n in range(xs.shape[0]):
+        ix, iy, a, b, w00, w01, w10, w11 = _phase_weights(xs[n], ys[n], phases)
+        k = kinds[n]
+        amp = np.float32(amps[n])
+        top, left = iy - centre, ix - centre
+        for row in range(f.shape[-2]):
+            y = top + row
+            if y < 0 or y >= height:
                 continue
-            for col in range(lo, hi):
-                x = left + col
-                value = amp * lerp(f, k, b, a, row, col, w00, w01, w10, w11)
-                if opaque:
-                    out[y, x] = out[y, x] * (one - lerp(alpha, k, b, a, row, col, w00, w01, w10, w11)) + value
-                else:
-                    out[y, x] += value
+            lo, hi = max(spans[row, 0], -left), min(spans[row, 1], width - left)
+            line = out[y, left + lo : left + hi]
+            f00, f01 = f[k, b, a, row, lo:hi], f[k, b, a + 1, row, lo:hi]
+            f10, f11 = f[k, b + 1, a, row, lo:hi], f[k, b + 1, a + 1, row, lo:hi]
+            a00, a01 = alpha[k, b, a, row, lo:hi], alpha[k, b, a + 1, row, lo:hi]
+            a10, a11 = alpha[k, b + 1, a, row, lo:hi], alpha[k, b + 1, a + 1, row, lo:hi]
+            for col in range(hi - lo):
+                value = amp * (w00 * f00[col] + w01 * f01[col] + w10 * f10[col] + w11 * f11[col])
+                cover = w00 * a00[col] + w01 * a01[col] + w10 * a10[col] + w11 * a11[col] if opaque else np.float32(0.0)
+                line[col] = line[col] * (one - cover) + value
+
+
+def composite(out, xs, ys, amps, kinds, f, alpha, opaque, same, phases, centre, spans):
+    """Composite spheres into ``out`` (float32, modified in place) in the given order: out ← out (1 − α) + A f
+    (α = 0 when not opaque; f is not read when ``same``, f = α), bilinear between the template phases about each
+    centre (px). ``kinds`` picks each sphere's template; ``spans`` bound each patch row's non-zero columns.
+
+    Each patch row is one loop over contiguous row slices, which LLVM vectorizes (2–3 × faster than indexing the
+    5-D tables per pixel); the two looks have their own kernels because a branch between them in the row loop
+    keeps numba's reference counting of the slices in the loop and costs that gain again."""
+    if same:
+        _composite_opaque(out, xs, ys, amps, kinds, alpha, phases, centre, spans)
+    else:
+        _composite_painted(out, xs, ys, amps, kinds, f, alpha, opaque, phases, centre, spans)
 
 
 def row_spans(mask: np.ndarray, segments: int = 1) -> np.ndarray:
@@ -250,21 +279,5 @@ def draw_sphere(templates: Templates, x: float, y: float, shape: tuple[int, int]
         templates.phases,
         templates.centre,
         row_spans((np.abs(f) > tail) | (np.abs(alpha) > tail)),
-        solid_spans(alpha >= np.float32(1.0 - TAIL)),
     )
     return image
-
-
-def solid_spans(mask: np.ndarray) -> np.ndarray:
-    """For each row, the widest run of columns [lo, hi) where ``mask`` holds for every template (lo = hi = 0 when
-    there is none); shape (rows, 2)."""
-    patch = mask.reshape(-1, *mask.shape[-2:]).all(axis=0)
-    spans = np.zeros((patch.shape[0], 2), dtype=np.int64)
-    for row, values in enumerate(patch):
-        padded = np.concatenate([[False], values, [False]]).astype(np.int8)
-        starts = np.flatnonzero(np.diff(padded) == 1)
-        ends = np.flatnonzero(np.diff(padded) == -1)
-        if len(starts):
-            widest = np.argmax(ends - starts)
-            spans[row] = starts[widest], ends[widest]
-    return spans

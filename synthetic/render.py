@@ -29,13 +29,13 @@ thread that renders them.
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-import cv2
 import numba
 import numpy as np
 import pandas as pd
@@ -51,9 +51,9 @@ from pipeline.particle_model import (
     lerp,
     phase_of,
     row_spans,
-    solid_spans,
 )
 from pipeline.progress import NoProgress
+from synthetic.noise import normal_pair
 from synthetic.scene import Optics, Scene
 from synthetic.simulate import height_levels_mm
 
@@ -222,36 +222,93 @@ def _fisher(
     return out
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True)
+@numba.njit(nogil=True, cache=True, fastmath=True, error_model="numpy", inline="always")
+def _level(mean, deviate, read_sq, shot_on, gain, quantize, saturate, top):  # pragma: no cover - compiled
+    """One pixel's recorded value: μ plus √(σ_r² + μ) times a standard normal deviate, gain, rounding, clipping."""
+    value = (mean + np.sqrt(read_sq + shot_on * mean) * deviate) * gain
+    if quantize:
+        value = np.floor(value + np.float32(0.5))
+    if saturate:
+        value = min(max(value, np.float32(0.0)), top)
+    return value
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True, error_model="numpy")
 def _digitize(
-    expected, noisy, normal, read, shot, gain, quantize, saturate, full_scale, exact_below, out
+    expected, key, noisy, read, shot, gain, quantize, saturate, full_scale, exact_below, out
 ):  # pragma: no cover
-    """Noise (Gaussian limit of shot noise plus read noise) when ``noisy``, gain, rounding and clipping into
-    ``out``; returns the number of pixels whose mean is below ``exact_below`` (their shot noise must be drawn
-    exactly)."""
+    """Noise (Gaussian limit of shot noise plus read noise, deviates of :func:`synthetic.noise.normal_pair` under
+    ``key``, laid out as :func:`synthetic.noise.fill_normal` lays them) when ``noisy``, gain, rounding and
+    clipping into ``out``; returns the number of pixels whose mean is below ``exact_below`` (their shot noise must
+    be drawn exactly)."""
     height, width = expected.shape
+    pairs = width // 2
+    half = width - pairs
     low = 0
     read_sq = np.float32(read * read)
     shot_on = np.float32(1.0 if shot else 0.0)
     gain32 = np.float32(gain)
     top = np.float32(full_scale)
     zero = np.float32(0.0)
-    half = np.float32(0.5)
+    whole = quantize and saturate
     for y in range(height):
-        for x in range(width):
-            mean = expected[y, x]
-            value = mean
-            if noisy:
-                value += np.sqrt(read_sq + shot_on * mean) * normal[y, x]
-                if shot and mean < exact_below:
-                    low += 1
-            value *= gain32
-            if quantize:
-                value = np.floor(value + half)
-            if saturate:
-                value = min(max(value, zero), top)
-            out[y, x] = value
+        # Row halves as separate views: with both stores into one array the loop is not vectorized.
+        mean_left, mean_right = expected[y, :pairs], expected[y, half:]
+        out_left, out_right = out[y, :pairs], out[y, half:]
+        if noisy:
+            for x in range(pairs):
+                first, second = normal_pair(key, y * half + x)
+                left = _level(mean_left[x], first, read_sq, shot_on, gain32, quantize, saturate, top)
+                right = _level(mean_right[x], second, read_sq, shot_on, gain32, quantize, saturate, top)
+                if whole:  # through int32: a float stored straight into 8 or 16 bits is not vectorized
+                    out_left[x], out_right[x] = np.int32(left), np.int32(right)
+                else:
+                    out_left[x], out_right[x] = left, right
+            if half > pairs:
+                first = normal_pair(key, y * half + pairs)[0]
+                out[y, pairs] = _level(expected[y, pairs], first, read_sq, shot_on, gain32, quantize, saturate, top)
+            if shot:
+                for x in range(width):
+                    low += expected[y, x] < exact_below
+        else:
+            for x in range(width):
+                out[y, x] = _level(expected[y, x], zero, zero, zero, gain32, quantize, saturate, top)
     return low
+
+
+@dataclass(frozen=True)
+class SphereSprites:
+    """The templates of a camera's sphere images, one per apparent size, stacked as (size, K + 1, K + 1, P, P)
+    arrays, with the row spans the kernels visit: where any image is above :data:`TAIL` (``image_spans``) and
+    where the derivatives matter (``slope_spans``)."""
+
+    templates: Templates
+    stack: dict[str, np.ndarray]
+    image_spans: np.ndarray
+    slope_spans: np.ndarray
+
+
+@functools.lru_cache(maxsize=4)
+def sphere_sprites(looks: tuple[Look, ...], supersample: int) -> SphereSprites:
+    """Templates and spans for spheres of the given looks on one shared patch (cached: a scene's camera is built
+    once per process however many movies it renders; the stacked arrays are read-only)."""
+    centre = max(math.ceil(look.extent_px) + 1 for look in looks)
+    templates = [build_templates(look, supersample, centre=centre) for look in looks]
+    stack = {
+        name: np.stack([getattr(t, name) for t in templates]) for name in ("f", "alpha", "dfdx", "dfdy", "dadx", "dady")
+    }
+    for array in stack.values():
+        array.flags.writeable = False
+    tail = np.float32(TAIL)
+    image = (np.abs(stack["f"]) > tail) | (np.abs(stack["alpha"]) > tail)
+    slope = sum(np.abs(stack[name]) for name in ("dfdx", "dfdy", "dadx", "dady"))
+    slope = slope > SLOPE_TAIL * slope.max()
+    return SphereSprites(
+        templates=templates[0],
+        stack=stack,
+        image_spans=row_spans(image),
+        slope_spans=row_spans(slope, segments=2),
+    )
 
 
 @dataclass(frozen=True)
@@ -284,23 +341,14 @@ class Camera:
         diameter_mm = scene.particles.diameter_mm
         self.z_middle_mm = 0.5 * scene.cell.gap_diameters * diameter_mm
         self.level_scales = self._level_scales()
-        looks = [look_for(camera.look, scene.diameter_px, optics, scale) for scale in self.level_scales]
-        centre = max(math.ceil(look.extent_px) + 1 for look in looks)
-        templates = [build_templates(look, camera.supersample, centre=centre) for look in looks]
-        self.templates: Templates = templates[0]
-        self.stack = {
-            name: np.stack([getattr(t, name) for t in templates])
-            for name in ("f", "alpha", "dfdx", "dfdy", "dadx", "dady")
-        }
-        self.opaque = templates[0].look.opaque
+        looks = tuple(look_for(camera.look, scene.diameter_px, optics, scale) for scale in self.level_scales)
+        sprites = sphere_sprites(looks, camera.supersample)
+        self.templates: Templates = sprites.templates
+        self.stack = sprites.stack
+        self.image_spans = sprites.image_spans
+        self.slope_spans = sprites.slope_spans
+        self.opaque = looks[0].opaque
         self.same_f_alpha = camera.look == "disk"
-        tail = np.float32(TAIL)
-        image = (np.abs(self.stack["f"]) > tail) | (np.abs(self.stack["alpha"]) > tail)
-        slope = sum(np.abs(self.stack[name]) for name in ("dfdx", "dfdy", "dadx", "dady"))
-        slope = slope > SLOPE_TAIL * slope.max()
-        self.image_spans = row_spans(image)
-        self.solid_spans = solid_spans(self.stack["alpha"] >= np.float32(1.0 - TAIL))
-        self.slope_spans = row_spans(slope, segments=2)
         self.plate = self._plate()
         self.light = self._light()
         self.exposure_instants = self._instants()
@@ -385,7 +433,6 @@ class Camera:
                 self.templates.phases,
                 self.templates.centre,
                 self.image_spans,
-                self.solid_spans,
             )
             total = layer if total is None else total + layer
         if len(instants) > 1:
@@ -410,23 +457,18 @@ class Camera:
     def digitize(self, expected_e: np.ndarray, frame_index: int) -> np.ndarray:
         """One recorded frame: noise on μ, gain, rounding and clipping for the effects that are on.
 
-        The pixels' normal deviates come from OpenCV's generator (``cv2.randn``, a quarter of the cost of numpy's
-        here), seeded for each frame from ``numpy.random.SeedSequence([seed, 2, frame])``; the exact Poisson draws
-        below :data:`POISSON_EXACT_BELOW_E` come from ``numpy.random.default_rng`` of that sequence.
+        The pixels' normal deviates are those of :mod:`synthetic.noise` under the frame's key (the first word of
+        ``numpy.random.SeedSequence([seed, 2, frame])``), computed where they are used; the exact Poisson draws below
+        :data:`POISSON_EXACT_BELOW_E` and their read noise come from ``numpy.random.default_rng`` of that sequence.
         """
         effects = self.scene.effects
         out = np.empty(expected_e.shape, dtype=self.dtype)
-        noisy = effects.shot_noise or effects.read_noise
         read = self.scene.optics.read_noise_e if effects.read_noise else 0.0
-        normal = self._scratch("normal", expected_e.shape if noisy else (1, 1))
         stream = np.random.SeedSequence([self.scene.seed, 2, frame_index])
-        if noisy:
-            cv2.setRNGSeed(int(stream.generate_state(1)[0] & 0x7FFFFFFF))
-            cv2.randn(normal, 0.0, 1.0)
         low = _digitize(
             expected_e,
-            noisy,
-            normal,
+            stream.generate_state(1, dtype=np.uint64)[0],
+            effects.shot_noise or effects.read_noise,
             read,
             effects.shot_noise,
             self.gain,
@@ -439,7 +481,8 @@ class Camera:
         if low:
             exact = expected_e < POISSON_EXACT_BELOW_E
             rng = np.random.default_rng(stream)
-            value = (rng.poisson(expected_e[exact]) + read * normal[exact]) * self.gain
+            mean = expected_e[exact]
+            value = (rng.poisson(mean) + read * rng.standard_normal(len(mean))) * self.gain
             if effects.quantization:
                 value = np.floor(value + 0.5)
             if effects.saturation:
@@ -513,11 +556,21 @@ def illumination_map(width: int, height: int, gradient: float, vignetting: float
     return (ramp * (1.0 - vignetting * radius_sq / corner_sq)).astype(np.float32)
 
 
+def by_frame(truth: pd.DataFrame) -> pd.DataFrame:
+    """The truth ordered by frame, then particle (the table itself when it already is, as the simulator writes
+    it: sorting 10⁵ rows again costs more than a frame's rendering)."""
+    frame, particle = truth.frame.to_numpy(), truth.particle.to_numpy()
+    step_frame, step_particle = np.diff(frame), np.diff(particle)
+    if np.all((step_frame > 0) | ((step_frame == 0) & (step_particle > 0))):
+        return truth
+    return truth.sort_values(["frame", "particle"], kind="stable")
+
+
 def frame_inputs(truth: pd.DataFrame, scene: Scene) -> tuple[np.ndarray, list[FrameInput]]:
     """Split a truth table into per-frame inputs in the scene camera's pixel coordinates."""
     origin = np.asarray(scene.window_origin_mm)
     scale = scene.mm_per_px
-    table = truth.sort_values(["frame", "particle"], kind="stable")
+    table = by_frame(truth)
     frames, starts = np.unique(table.frame.to_numpy(), return_index=True)
     bounds = [*starts[1:], len(table)]
     x = (table.x_mm.to_numpy() - origin[0]) / scale - 0.5
@@ -563,8 +616,7 @@ def render_movie(
             bounds_x.append(crlb_x)
             bounds_y.append(crlb_y)
             bar.update(1)
-    table = truth.drop(columns=["crlb_x", "crlb_y"], errors="ignore")
-    table = table.sort_values(["frame", "particle"], kind="stable").reset_index(drop=True)
+    table = by_frame(truth.drop(columns=["crlb_x", "crlb_y"], errors="ignore")).reset_index(drop=True)
     table["x"] = np.concatenate([frame.x for frame in inputs])
     table["y"] = np.concatenate([frame.y for frame in inputs])
     if with_crlb:

@@ -196,10 +196,13 @@ def test_an_effect_that_is_off_does_no_work(monkeypatch):
 
     monkeypatch.setattr(render, "illumination_map", refuse)
     monkeypatch.setattr(render, "gaussian_filter", refuse)
-    monkeypatch.setattr(render.cv2, "randn", refuse)
+    monkeypatch.setattr(np.random, "default_rng", refuse)
     camera = Camera(small_scene(*QUIET[:2]))
     assert len(camera.exposure_instants) == 1
-    camera.digitize(camera.expected(frame((50.0, 50.0))), 0)
+    expected = camera.expected(frame((50.0, 50.0)))
+    # Without noise no deviate enters: the frame is the rounded, clipped signal, whatever the frame's noise key.
+    clean = np.clip(np.floor(expected * np.float32(camera.gain) + np.float32(0.5)), 0, 255)
+    assert np.array_equal(camera.digitize(expected, 0), clean) and np.array_equal(camera.digitize(expected, 9), clean)
 
 
 def test_same_seed_same_frames_other_frame_other_noise():

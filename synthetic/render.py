@@ -83,8 +83,108 @@ def _gradient(
     return gx, gy
 
 
+@numba.njit(nogil=True, cache=True, fastmath=True, error_model="numpy")
+def _fisher_disk(weights, plate, xs, ys, amps, kinds, dadx, dady, phases, centre, spans):  # pragma: no cover
+    """Fisher information (I_xx, I_yy, I_xy) of each sphere of the disk look (f = α) in a frame without motion
+    blur: ∂μ/∂θ = (A − B) ∂α/∂θ, bilinear between the template phases; ``weights`` is L²/v per pixel.
+
+    Each row segment is one loop over contiguous row slices, which LLVM vectorizes (1.7 × faster than indexing the
+    5-D tables per pixel)."""
+    height, width = weights.shape
+    out = np.zeros((xs.shape[0], 3))
+    for n in range(xs.shape[0]):
+        ix, a, tx = phase_of(xs[n], phases)
+        iy, b, ty = phase_of(ys[n], phases)
+        w00 = np.float32((1.0 - ty) * (1.0 - tx))
+        w01 = np.float32((1.0 - ty) * tx)
+        w10 = np.float32(ty * (1.0 - tx))
+        w11 = np.float32(ty * tx)
+        k = kinds[n]
+        amp = np.float32(amps[n])
+        top, left = iy - centre, ix - centre
+        sxx = syy = sxy = 0.0
+        for row in range(dadx.shape[-2]):
+            y = top + row
+            if y < 0 or y >= height:
+                continue
+            for segment in range(0, spans.shape[1], 2):
+                lo = max(spans[row, segment], -left)
+                hi = min(spans[row, segment + 1], width - left)
+                weight, base = weights[y, left + lo : left + hi], plate[y, left + lo : left + hi]
+                ax00, ax01 = dadx[k, b, a, row, lo:hi], dadx[k, b, a + 1, row, lo:hi]
+                ax10, ax11 = dadx[k, b + 1, a, row, lo:hi], dadx[k, b + 1, a + 1, row, lo:hi]
+                ay00, ay01 = dady[k, b, a, row, lo:hi], dady[k, b, a + 1, row, lo:hi]
+                ay10, ay11 = dady[k, b + 1, a, row, lo:hi], dady[k, b + 1, a + 1, row, lo:hi]
+                for col in range(hi - lo):
+                    c = amp - base[col]
+                    gx = c * (w00 * ax00[col] + w01 * ax01[col] + w10 * ax10[col] + w11 * ax11[col])
+                    gy = c * (w00 * ay00[col] + w01 * ay01[col] + w10 * ay10[col] + w11 * ay11[col])
+                    sxx += gx * gx * weight[col]
+                    syy += gy * gy * weight[col]
+                    sxy += gx * gy * weight[col]
+        out[n, 0] = sxx
+        out[n, 1] = syy
+        out[n, 2] = sxy
+    return out
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True, error_model="numpy")
+def _fisher_still(
+    weights, plate, xs, ys, amps, kinds, dfdx, dfdy, dadx, dady, alpha_terms, phases, centre, spans
+):  # pragma: no cover - compiled
+    """Fisher information (I_xx, I_yy, I_xy) of each sphere in a frame without motion blur: ∂μ/∂θ = A ∂f/∂θ −
+    B ∂α/∂θ (the second term with ``alpha_terms``), bilinear between the template phases; ``weights`` is L²/v per
+    pixel. Each row segment is one loop over contiguous row slices, which LLVM vectorizes (3 × faster than
+    indexing the 5-D tables per pixel, on the specular look)."""
+    height, width = weights.shape
+    out = np.zeros((xs.shape[0], 3))
+    alpha_on = np.float32(1.0 if alpha_terms else 0.0)
+    for n in range(xs.shape[0]):
+        ix, a, tx = phase_of(xs[n], phases)
+        iy, b, ty = phase_of(ys[n], phases)
+        w00 = np.float32((1.0 - ty) * (1.0 - tx))
+        w01 = np.float32((1.0 - ty) * tx)
+        w10 = np.float32(ty * (1.0 - tx))
+        w11 = np.float32(ty * tx)
+        k = kinds[n]
+        amp = np.float32(amps[n])
+        top, left = iy - centre, ix - centre
+        sxx = syy = sxy = 0.0
+        for row in range(dfdx.shape[-2]):
+            y = top + row
+            if y < 0 or y >= height:
+                continue
+            for segment in range(0, spans.shape[1], 2):
+                lo = max(spans[row, segment], -left)
+                hi = min(spans[row, segment + 1], width - left)
+                weight, base = weights[y, left + lo : left + hi], plate[y, left + lo : left + hi]
+                fx00, fx01 = dfdx[k, b, a, row, lo:hi], dfdx[k, b, a + 1, row, lo:hi]
+                fx10, fx11 = dfdx[k, b + 1, a, row, lo:hi], dfdx[k, b + 1, a + 1, row, lo:hi]
+                fy00, fy01 = dfdy[k, b, a, row, lo:hi], dfdy[k, b, a + 1, row, lo:hi]
+                fy10, fy11 = dfdy[k, b + 1, a, row, lo:hi], dfdy[k, b + 1, a + 1, row, lo:hi]
+                ax00, ax01 = dadx[k, b, a, row, lo:hi], dadx[k, b, a + 1, row, lo:hi]
+                ax10, ax11 = dadx[k, b + 1, a, row, lo:hi], dadx[k, b + 1, a + 1, row, lo:hi]
+                ay00, ay01 = dady[k, b, a, row, lo:hi], dady[k, b, a + 1, row, lo:hi]
+                ay10, ay11 = dady[k, b + 1, a, row, lo:hi], dady[k, b + 1, a + 1, row, lo:hi]
+                for col in range(hi - lo):
+                    shade = alpha_on * base[col]
+                    gx = amp * (w00 * fx00[col] + w01 * fx01[col] + w10 * fx10[col] + w11 * fx11[col]) - shade * (
+                        w00 * ax00[col] + w01 * ax01[col] + w10 * ax10[col] + w11 * ax11[col]
+                    )
+                    gy = amp * (w00 * fy00[col] + w01 * fy01[col] + w10 * fy10[col] + w11 * fy11[col]) - shade * (
+                        w00 * ay00[col] + w01 * ay01[col] + w10 * ay10[col] + w11 * ay11[col]
+                    )
+                    sxx += gx * gx * weight[col]
+                    syy += gy * gy * weight[col]
+                    sxy += gx * gy * weight[col]
+        out[n, 0] = sxx
+        out[n, 1] = syy
+        out[n, 2] = sxy
+    return out
+
+
 @numba.njit(nogil=True, cache=True, fastmath=True)
-def _fisher(
+def _fisher_blurred(
     weights,
     plate,
     xs,
@@ -102,8 +202,8 @@ def _fisher(
     margin,
     spans,
 ):  # pragma: no cover - compiled
-    """Fisher information (I_xx, I_yy, I_xy) of each sphere; xs, ys have shape (spheres, instants); ``weights``
-    is L²/v per pixel (illumination squared over the noise variance)."""
+    """Fisher information (I_xx, I_yy, I_xy) of each sphere under motion blur; xs, ys have shape (spheres,
+    instants); ``weights`` is L²/v per pixel (illumination squared over the noise variance)."""
     height, width = weights.shape
     size = dfdx.shape[-1]
     spheres, instants = xs.shape
@@ -114,53 +214,6 @@ def _fisher(
     for n in range(spheres):
         k = kinds[n]
         amp = amps[n]
-        if instants == 1:
-            ix, a, tx = phase_of(xs[n, 0], phases)
-            iy, b, ty = phase_of(ys[n, 0], phases)
-            w00 = np.float32((1.0 - ty) * (1.0 - tx))
-            w01 = np.float32((1.0 - ty) * tx)
-            w10 = np.float32(ty * (1.0 - tx))
-            w11 = np.float32(ty * tx)
-            amp32 = np.float32(amp)
-            top = iy - centre
-            left = ix - centre
-            sxx = 0.0
-            syy = 0.0
-            sxy = 0.0
-            for row in range(size):
-                y = top + row
-                if y < 0 or y >= height:
-                    continue
-                for segment in range(0, spans.shape[1], 2):
-                    for col in range(max(spans[row, segment], -left), min(spans[row, segment + 1], width - left)):
-                        x = left + col
-                        gx, gy = _gradient(
-                            dfdx,
-                            dfdy,
-                            dadx,
-                            dady,
-                            k,
-                            b,
-                            a,
-                            row,
-                            col,
-                            w00,
-                            w01,
-                            w10,
-                            w11,
-                            amp32,
-                            plate[y, x],
-                            alpha_terms,
-                            same,
-                        )
-                        weight = weights[y, x]
-                        sxx += gx * gx * weight
-                        syy += gy * gy * weight
-                        sxy += gx * gy * weight
-            out[n, 0] = sxx
-            out[n, 1] = syy
-            out[n, 2] = sxy
-            continue
         # Motion blur: the derivative of the exposure's mean image, accumulated over instants, then squared.
         grad_x[:, :] = 0.0
         grad_y[:, :] = 0.0
@@ -220,6 +273,24 @@ def _fisher(
                 out[n, 1] += gy * gy * weight
                 out[n, 2] += gx * gy * weight
     return out
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _fisher_weights(expected, light, lit, gain, shot, read_sq, quantum, out):  # pragma: no cover - compiled
+    """out = L² / max(g² (μ · shot + σ_r²) + quantum, 1e-12), in one pass (see :meth:`Camera.fisher_weights`)."""
+    height, width = expected.shape
+    gain_sq = np.float32(gain * gain)
+    shot_on = np.float32(1.0 if shot else 0.0)
+    read32 = np.float32(read_sq)
+    quantum32 = np.float32(quantum)
+    floor = np.float32(1e-12)
+    for y in range(height):
+        for x in range(width):
+            variance = gain_sq * (shot_on * max(expected[y, x], np.float32(0.0)) + read32) + quantum32
+            weight = np.float32(1.0) / max(variance, floor)
+            if lit:
+                weight *= light[y, x] * light[y, x]
+            out[y, x] = weight
 
 
 @numba.njit(nogil=True, cache=True, fastmath=True, error_model="numpy", inline="always")
@@ -350,6 +421,8 @@ class Camera:
         self.opaque = looks[0].opaque
         self.same_f_alpha = camera.look == "disk"
         self.plate = self._plate()
+        self.plate_dn = self.plate * np.float32(self.gain)
+        self.plate_visible = bool(np.any(self.plate_dn))
         self.light = self._light()
         self.exposure_instants = self._instants()
         self._buffers = threading.local()
@@ -441,18 +514,23 @@ class Camera:
             total *= self.light
         return total
 
-    def variance_dn2(self, expected_e: np.ndarray) -> np.ndarray:
-        """Per-pixel noise variance in DN² for the noise effects that are on (at least a tiny floor)."""
+    def fisher_weights(self, expected_e: np.ndarray) -> np.ndarray:
+        """L²/v per pixel: the illumination squared over the noise variance v in DN² for the noise effects that are
+        on, v = g² (μ [shot noise] + σ_r² [read noise]) + 1/12 [quantization], at least 1e-12 (float32, a buffer
+        reused by the calling thread)."""
         effects = self.scene.effects
-        variance_e = np.zeros_like(expected_e)
-        if effects.shot_noise:
-            variance_e += np.maximum(expected_e, 0.0)
-        if effects.read_noise:
-            variance_e += self.scene.optics.read_noise_e**2
-        variance = variance_e * self.gain**2
-        if effects.quantization:
-            variance += 1.0 / 12.0
-        return np.maximum(variance, 1e-12)
+        weights = self._scratch("weights", expected_e.shape)
+        _fisher_weights(
+            expected_e,
+            self.light,
+            effects.illumination,
+            self.gain,
+            effects.shot_noise,
+            self.scene.optics.read_noise_e**2 if effects.read_noise else 0.0,
+            1.0 / 12.0 if effects.quantization else 0.0,
+            weights,
+        )
+        return weights
 
     def digitize(self, expected_e: np.ndarray, frame_index: int) -> np.ndarray:
         """One recorded frame: noise on μ, gain, rounding and clipping for the effects that are on.
@@ -499,28 +577,60 @@ class Camera:
         ys = frame.y[:, None] + frame.vy[:, None] * instants[None, :]
         reach = np.max(np.abs(np.concatenate([xs - frame.x[:, None], ys - frame.y[:, None]], axis=1)), initial=0.0)
         gain = self.gain
-        plate_dn = self.plate * gain
-        weights = 1.0 / self.variance_dn2(expected_e)
-        if self.scene.effects.illumination:
-            weights *= self.light * self.light
-        information = _fisher(
-            weights.astype(np.float32, copy=False),
-            plate_dn,
-            xs,
-            ys,
-            amps * gain,
-            kinds,
-            self.stack["dfdx"],
-            self.stack["dfdy"],
-            self.stack["dadx"],
-            self.stack["dady"],
-            self.opaque and bool(np.any(plate_dn)),
-            self.same_f_alpha,
-            self.templates.phases,
-            self.templates.centre,
-            math.ceil(reach) + 1,
-            self.slope_spans,
-        )
+        plate_dn = self.plate_dn
+        weights = self.fisher_weights(expected_e)
+        alpha_terms = self.opaque and self.plate_visible
+        stack, phases, centre, spans = self.stack, self.templates.phases, self.templates.centre, self.slope_spans
+        if len(instants) > 1:
+            information = _fisher_blurred(
+                weights,
+                plate_dn,
+                xs,
+                ys,
+                amps * gain,
+                kinds,
+                stack["dfdx"],
+                stack["dfdy"],
+                stack["dadx"],
+                stack["dady"],
+                alpha_terms,
+                self.same_f_alpha,
+                phases,
+                centre,
+                math.ceil(reach) + 1,
+                spans,
+            )
+        elif self.same_f_alpha:
+            information = _fisher_disk(
+                weights,
+                plate_dn,
+                xs[:, 0],
+                ys[:, 0],
+                amps * gain,
+                kinds,
+                stack["dadx"],
+                stack["dady"],
+                phases,
+                centre,
+                spans,
+            )
+        else:
+            information = _fisher_still(
+                weights,
+                plate_dn,
+                xs[:, 0],
+                ys[:, 0],
+                amps * gain,
+                kinds,
+                stack["dfdx"],
+                stack["dfdy"],
+                stack["dadx"],
+                stack["dady"],
+                alpha_terms,
+                phases,
+                centre,
+                spans,
+            )
         xx, yy, xy = information[:, 0], information[:, 1], information[:, 2]
         determinant = xx * yy - xy * xy
         with np.errstate(divide="ignore", invalid="ignore"):

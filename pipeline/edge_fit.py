@@ -54,6 +54,9 @@ CHORD_TOLERANCE_RADII = 0.5
 noise, a touching neighbour's glow, or a saturated sphere, whose half-level circle is wider than R)."""
 HELD_STEPS = 4
 """Further Gauss–Newton steps for the spheres whose start went back to its candidate (:func:`keep_apart`)."""
+COARSE_STRIDE = 3
+"""Every Gauss–Newton step but the last uses every this-many-th row of the annulus: it need only bring the centre,
+peak and plate level close."""
 SIZE_RANGE = (1.0 / 1.1**2, 1.0 / 0.9**2)
 """Bounds of q = (R / R_sphere)²: apparent radii within ±10 % of R."""
 MISFIT_FACTOR = 2.0
@@ -540,7 +543,7 @@ def fit_edges(
     column = np.zeros(unknowns)
     for step_index in range(steps):
         # All steps but the last use every third row: they need only bring the centres close.
-        stride = 3 if step_index < steps - 1 else 1
+        stride = COARSE_STRIDE if step_index < steps - 1 else 1
         starts, near = neighbours(xs, ys, hi + outer)
         old_x[:] = xs
         old_y[:] = ys

@@ -167,7 +167,7 @@ def lerp(table, k, b, a, row, col, w00, w01, w10, w11):  # pragma: no cover - co
 
 
 @numba.njit(nogil=True, cache=True, fastmath=True, inline="always")
-def _phase_weights(x, y, phases):  # pragma: no cover - compiled
+def phase_weights(x, y, phases):  # pragma: no cover - compiled
     """Pixel, phase indices and the four bilinear weights (float32) of a centre (x, y)."""
     ix, a, tx = phase_of(x, phases)
     iy, b, ty = phase_of(y, phases)
@@ -185,7 +185,7 @@ def _composite_opaque(out, xs, ys, amps, kinds, alpha, phases, centre, spans):  
     height, width = out.shape
     one = np.float32(1.0)
     for n in range(xs.shape[0]):
-        ix, iy, a, b, w00, w01, w10, w11 = _phase_weights(xs[n], ys[n], phases)
+        ix, iy, a, b, w00, w01, w10, w11 = phase_weights(xs[n], ys[n], phases)
         k = kinds[n]
         amp = np.float32(amps[n])
         top, left = iy - centre, ix - centre
@@ -208,7 +208,7 @@ def _composite_painted(out, xs, ys, amps, kinds, f, alpha, opaque, phases, centr
     height, width = out.shape
     one = np.float32(1.0)
     for n in range(xs.shape[0]):
-        ix, iy, a, b, w00, w01, w10, w11 = _phase_weights(xs[n], ys[n], phases)
+        ix, iy, a, b, w00, w01, w10, w11 = phase_weights(xs[n], ys[n], phases)
         k = kinds[n]
         amp = np.float32(amps[n])
         top, left = iy - centre, ix - centre

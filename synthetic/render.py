@@ -50,6 +50,7 @@ from pipeline.particle_model import (
     composite,
     lerp,
     phase_of,
+    phase_weights,
     row_spans,
 )
 from pipeline.progress import NoProgress
@@ -93,12 +94,7 @@ def _fisher_disk(weights, plate, xs, ys, amps, kinds, dadx, dady, phases, centre
     height, width = weights.shape
     out = np.zeros((xs.shape[0], 3))
     for n in range(xs.shape[0]):
-        ix, a, tx = phase_of(xs[n], phases)
-        iy, b, ty = phase_of(ys[n], phases)
-        w00 = np.float32((1.0 - ty) * (1.0 - tx))
-        w01 = np.float32((1.0 - ty) * tx)
-        w10 = np.float32(ty * (1.0 - tx))
-        w11 = np.float32(ty * tx)
+        ix, iy, a, b, w00, w01, w10, w11 = phase_weights(xs[n], ys[n], phases)
         k = kinds[n]
         amp = np.float32(amps[n])
         top, left = iy - centre, ix - centre
@@ -140,12 +136,7 @@ def _fisher_still(
     out = np.zeros((xs.shape[0], 3))
     alpha_on = np.float32(1.0 if alpha_terms else 0.0)
     for n in range(xs.shape[0]):
-        ix, a, tx = phase_of(xs[n], phases)
-        iy, b, ty = phase_of(ys[n], phases)
-        w00 = np.float32((1.0 - ty) * (1.0 - tx))
-        w01 = np.float32((1.0 - ty) * tx)
-        w10 = np.float32(ty * (1.0 - tx))
-        w11 = np.float32(ty * tx)
+        ix, iy, a, b, w00, w01, w10, w11 = phase_weights(xs[n], ys[n], phases)
         k = kinds[n]
         amp = np.float32(amps[n])
         top, left = iy - centre, ix - centre

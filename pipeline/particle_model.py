@@ -233,7 +233,7 @@ def composite(out, xs, ys, amps, kinds, f, alpha, opaque, same, phases, centre, 
     (α = 0 when not opaque; f is not read when ``same``, f = α), bilinear between the template phases about each
     centre (px). ``kinds`` picks each sphere's template; ``spans`` bound each patch row's non-zero columns.
 
-    Each patch row is one loop over contiguous row slices, which LLVM vectorizes (2–3 × faster than indexing the
+    Each patch row is one loop over contiguous row slices, which LLVM vectorizes (1.5–2.3 × faster than indexing the
     5-D tables per pixel); the two looks have their own kernels because a branch between them in the row loop
     keeps numba's reference counting of the slices in the loop and costs that gain again."""
     if same:

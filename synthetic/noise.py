@@ -1,7 +1,8 @@
 """Counter-based normal deviates for the camera's pixel noise, computed where they are used.
 
-Pixel k of a frame with key K (64 bits, from the scene's seed and the frame's index) takes its deviates from one
-SplitMix64 output (Steele, Lea & Flood, OOPSLA 2014; the finalizer of Stafford's "Mix13"):
+Pixel pair k of a frame with key K (64 bits, from the scene's seed and the frame's index; k = y ⌈W/2⌉ + x for
+row y) takes its deviates from one SplitMix64 output (Steele, Lea & Flood, OOPSLA 2014; the finalizer of
+Stafford's "Mix13"):
 
     h = mix(K + (k + 1) · 0x9E3779B97F4A7C15),
 
@@ -10,10 +11,10 @@ whose upper 32 bits give u₁ = (h₃₂ + ½) 2⁻³² in (0, 1) and 24 further
 
     z₀ = ρ cos 2πu₂,   z₁ = ρ sin 2πu₂,   ρ = √(−2 ln u₁),
 
-used for two pixels of a row (columns x and x + ⌈W/2⌉), so every pixel's deviate is a pure function of (K, row,
+used for columns x and x + ⌈W/2⌉ of row y, so every pixel's deviate is a pure function of (K, row,
 column): frames are the same whatever thread renders them and in whatever order. ln, sin and cos are evaluated with
-single-precision polynomials (errors below 1e-6 absolute; no library calls), so the compiler vectorizes the whole
-loop; with u₁ ≥ 2⁻³³ the largest |z| is 6.8 (a deviate beyond it has probability 1e-11).
+single-precision polynomials (errors below 2e-6 absolute, tested; no library calls), so the compiler vectorizes the
+whole loop; with u₁ ≥ 2⁻³³ the largest |z| is 6.8 (a deviate beyond it has probability 1e-11).
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ _SQRT_HALF_BITS = 0x3F3504F3  # float32 bits of √½: mantissas are reduced int
 @numba.njit(nogil=True, cache=True, fastmath=True, error_model="numpy", inline="always")
 def log_unit(x):  # pragma: no cover - compiled
     """ln x for a positive, normal float32 x: x = 2ᵉ m with m in [√½, √2), ln m = 2 atanh s, s = (m − 1)/(m + 1),
-    by its series to s⁹ (|s| ≤ 0.172, truncation below 4e-10)."""
+    by its series to s⁹ (|s| ≤ 0.172, truncation below 1e-9)."""
     bits = np.int64(_float_bits(x))
     exponent = (bits - _SQRT_HALF_BITS) >> 23
     mantissa = _bits_float(np.int32(bits - (exponent << 23)))
@@ -72,7 +73,7 @@ def log_unit(x):  # pragma: no cover - compiled
 @numba.njit(nogil=True, cache=True, fastmath=True, error_model="numpy", inline="always")
 def sincos_turn(u):  # pragma: no cover - compiled
     """sin 2πu and cos 2πu for u in [0, 1): Taylor series of sin θ and cos θ to θ¹⁵ and θ¹⁶ on θ = 2π(u − ½) in
-    [−π, π) (truncation below 8e-8), negated (2πu = θ + π)."""
+    [−π, π) (truncation below 1.5e-7), negated (2πu = θ + π)."""
     theta = np.float32(2.0 * math.pi) * (u - np.float32(0.5))
     t2 = theta * theta
     sine = theta * (

@@ -130,7 +130,7 @@ def _fisher_still(
 ):  # pragma: no cover - compiled
     """Fisher information (I_xx, I_yy, I_xy) of each sphere in a frame without motion blur: ∂μ/∂θ = A ∂f/∂θ −
     B ∂α/∂θ (the second term with ``alpha_terms``), bilinear between the template phases; ``weights`` is L²/v per
-    pixel. Each row segment is one loop over contiguous row slices, which LLVM vectorizes (3 × faster than
+    pixel. Each row segment is one loop over contiguous row slices, which LLVM vectorizes (9 × faster than
     indexing the 5-D tables per pixel, on the specular look)."""
     height, width = weights.shape
     out = np.zeros((xs.shape[0], 3))
@@ -352,8 +352,8 @@ class SphereSprites:
 
 @functools.lru_cache(maxsize=4)
 def sphere_sprites(looks: tuple[Look, ...], supersample: int) -> SphereSprites:
-    """Templates and spans for spheres of the given looks on one shared patch (cached: a scene's camera is built
-    once per process however many movies it renders; the stacked arrays are read-only)."""
+    """Templates and spans for spheres of the given looks on one shared patch (cached: built once per process for
+    every camera of these looks; the stacked arrays are read-only)."""
     centre = max(math.ceil(look.extent_px) + 1 for look in looks)
     templates = [build_templates(look, supersample, centre=centre) for look in looks]
     stack = {
@@ -659,7 +659,7 @@ def illumination_map(width: int, height: int, gradient: float, vignetting: float
 
 def by_frame(truth: pd.DataFrame) -> pd.DataFrame:
     """The truth ordered by frame, then particle (the table itself when it already is, as the simulator writes
-    it: sorting 10⁵ rows again costs more than a frame's rendering)."""
+    it: sorting the small cell's 34 000 rows again took about as long as rendering a frame)."""
     frame, particle = truth.frame.to_numpy(), truth.particle.to_numpy()
     step_frame, step_particle = np.diff(frame), np.diff(particle)
     if np.all((step_frame > 0) | ((step_frame == 0) & (step_particle > 0))):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 import re
 import sys
@@ -19,6 +20,7 @@ from pipeline.config import build, merge, parse_overrides, read_toml, to_mapping
 from pipeline.detect import (
     COLUMNS,
     DISK_LOOK_MIN_BRIGHT,
+    DISK_MODEL_MAX_UNEXPLAINED,
     DetectConfig,
     FastLocator,
     FlatFielded,
@@ -27,6 +29,7 @@ from pipeline.detect import (
     estimate_illumination,
     estimate_plate,
     make_locator,
+    unexplained_ratio,
 )
 from pipeline.errors import InputError
 from pipeline.link import LinkConfig, Tracker
@@ -195,15 +198,8 @@ def _run_detect(args: argparse.Namespace) -> int:
                     f"frame {start}; frames are divided by it (--set flat_field=false to keep them)",
                     file=sys.stderr,
                 )
-        if config.method in ("fast", "accurate") and not args.quiet:
-            share = _bright_share(first.frame(), locator)
-            if share < DISK_LOOK_MIN_BRIGHT:
-                print(
-                    f"note: only {share:.0%} of the disks found in frame {start} is bright; the spheres may not look "
-                    f"like the bright disks --method {config.method} fits (a specular highlight, a gaussian spot): "
-                    "try --method radial-symmetry",
-                    file=sys.stderr,
-                )
+        if config.method in ("fast", "accurate") and not args.quiet and first.frame() is not None:
+            _note_look(first.frame(), locator, config, start)
         plate = None
         if config.plate_map and config.method == "fast":
             plate, sampled = _estimated_plate(args.movie, movie.selection, len(movie), locator)
@@ -310,6 +306,30 @@ def _unwrapped(locator: Any) -> tuple[Any, Any]:
     if isinstance(locator, FlatFielded):
         return locator.flat, locator.locator
     return (lambda frame: frame), locator
+
+
+def _note_look(frame: np.ndarray, locator: Any, config: DetectConfig, start: int) -> None:
+    """A note when the first frame's spheres do not look like the bright disks in the focal plane that the fits
+    assume: too few bright pixels within D/2 of the centres found (:func:`pipeline.detect.bright_share`), or too
+    much light the model leaves unexplained (:func:`pipeline.detect.unexplained_ratio`; not judged with
+    ``fit_size``, whose model differs from the one measured)."""
+    share = _bright_share(frame, locator)
+    unexplained = float("nan") if config.fit_size else unexplained_ratio(frame, config)
+    if not (share < DISK_LOOK_MIN_BRIGHT or unexplained > DISK_MODEL_MAX_UNEXPLAINED):
+        return
+    seen = f"{share:.0%} of the disks found is bright (over 90 % for such disks)"
+    hints = "for a specular highlight or a gaussian spot try --method radial-symmetry with --diameter-px"
+    if not config.fit_size:
+        if math.isinf(unexplained):
+            seen += " and the model fits no sphere"
+        else:
+            seen += f" and the model leaves {unexplained:.1f} times the pixel noise unexplained (1-2)"
+        hints += ", for spheres moving out of the focal plane --set fit_size=true"
+    print(
+        f"note: the spheres of frame {start} may not be the bright disks in the focal plane that --method "
+        f"{config.method} fits: {seen}; {hints}",
+        file=sys.stderr,
+    )
 
 
 def _bright_share(frame: np.ndarray | None, locator: Any) -> float:

@@ -362,14 +362,36 @@ def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: flo
         raise ValueError("no sphere of more than 4 px is seen")
     guess = 2.0 * float(np.median(peaks))
 
-    def misfit(diameter: float) -> float:
-        trial = dataclasses.replace(config, diameter_px=diameter, supersample=2, iterations=min(config.iterations, 10))
-        return JointFitLocator(trial).misfit(image)
-
     best = minimize_scalar(
-        misfit, bounds=(0.9 * guess, 1.25 * guess), method="bounded", options={"xatol": tolerance_px}
+        lambda diameter: _quick_misfit(image, config, diameter),
+        bounds=(0.9 * guess, 1.25 * guess),
+        method="bounded",
+        options={"xatol": tolerance_px},
     )
     return float(best.x)
+
+
+def _quick_misfit(image: np.ndarray, config: DetectConfig, diameter_px: float) -> float:
+    """:meth:`JointFitLocator.misfit` of a float32 frame for spheres of ``diameter_px``, with coarser templates
+    (supersample 2) and at most 10 steps."""
+    trial = dataclasses.replace(config, diameter_px=diameter_px, supersample=2, iterations=min(config.iterations, 10))
+    return JointFitLocator(trial).misfit(image)
+
+
+def unexplained_ratio(frame: np.ndarray, config: DetectConfig) -> float:
+    """The ideal-particle fit's mean squared residual over one frame (:meth:`JointFitLocator.misfit`, spheres of
+    ``config.diameter_px``) over the frame's pixel noise variance σ², σ from the median absolute deviation of the
+    differences of neighbouring pixels along rows (σ² = (1.4826 MAD)² / 2; the edges are too few to move it).
+
+    Measured on rendered frames: 1.1–1.8 for bright disks in the focal plane (with uneven light or a textured plate
+    too), 10 for spheres moving out of the plane, 12 for gaussian spots, 24 for specular spheres (D estimated)."""
+    image = np.ascontiguousarray(frame, dtype=np.float32)
+    steps = np.diff(image, axis=1)
+    mad = float(np.median(np.abs(steps - np.median(steps))))
+    noise = (1.4826 * mad) ** 2 / 2.0
+    if not noise > 0:
+        return float("nan")
+    return _quick_misfit(image, config, config.diameter_px) / noise
 
 
 class FastLocator:
@@ -681,6 +703,9 @@ def _plate_levels(sums: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, np.n
 
 DISK_LOOK_MIN_BRIGHT = 0.5
 """Below this bright share of the disks found, the spheres do not look like the bright disks the fits assume."""
+DISK_MODEL_MAX_UNEXPLAINED = 4.0
+"""Above this :func:`unexplained_ratio`, the ideal-particle model does not describe the frame (twice the largest
+ratio measured on bright disks in the focal plane)."""
 
 
 def bright_share(frame: np.ndarray, table: np.ndarray, diameter_px: float) -> float:

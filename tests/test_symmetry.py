@@ -7,7 +7,15 @@ import pytest
 from scipy.spatial import cKDTree
 
 from pipeline.cli import main
-from pipeline.detect import COLUMNS, DISK_LOOK_MIN_BRIGHT, bright_share, make_locator
+from pipeline.detect import (
+    COLUMNS,
+    DISK_LOOK_MIN_BRIGHT,
+    DISK_MODEL_MAX_UNEXPLAINED,
+    bright_share,
+    estimate_diameter,
+    make_locator,
+    unexplained_ratio,
+)
 from pipeline.store import open_run
 from synthetic.render import Camera, FrameInput
 from tests.conftest import small_scene
@@ -104,3 +112,24 @@ def test_the_bright_share_tells_the_disk_look_from_the_specular_one(rendered, sp
     disk = bright_share(frames[0][0], locator.locate_array(frames[0][0]), 40.65)
     specular = bright_share(specular_frames[0][0], locator.locate_array(specular_frames[0][0]), 40.65)
     assert disk > 0.85 and specular < DISK_LOOK_MIN_BRIGHT < disk, (disk, specular)
+
+
+def test_the_unexplained_light_tells_the_disk_look_from_the_specular_one_with_d_estimated(rendered, specular_frames):  # noqa: F811
+    """With D estimated, the disk fit takes a specular sphere's highlight for a small bright disk, so the bright
+    share cannot tell; the light the model leaves unexplained can (about 1 on the disk look, 20 and more here)."""
+    _, frames = rendered
+    disk = unexplained_ratio(frames[0][0], config(diameter_px=40.65))
+    guess = estimate_diameter(specular_frames[0][0], config())
+    specular = unexplained_ratio(specular_frames[0][0], config(diameter_px=guess))
+    assert disk < 2.0 < DISK_MODEL_MAX_UNEXPLAINED < specular, (disk, guess, specular)
+
+
+def test_detect_notes_a_specular_movie_with_d_estimated(movie, tmp_path, capsys):
+    truth, _ = movie
+    specular = tmp_path / "specular.avi"
+    assert (
+        main(["render", str(truth), "-o", str(specular), "--set", "camera.look=specular", "--no-crlb", "--quiet"]) == 0
+    )
+    assert main(["detect", str(specular), "-o", str(tmp_path / "run.h5"), "--frames", "0:1"]) == 0
+    notes = [line for line in capsys.readouterr().err.splitlines() if "may not be the bright disks" in line]
+    assert len(notes) == 1 and "--method radial-symmetry" in notes[0] and "unexplained" in notes[0]

@@ -322,7 +322,7 @@ def _note_look(frame: np.ndarray, locator: Any, config: DetectConfig, start: int
     if not config.fit_size:
         if math.isinf(unexplained):
             seen += " and the model fits no sphere"
-        else:
+        elif math.isfinite(unexplained):  # NaN: a frame without noise to compare with
             seen += f" and the model leaves {unexplained:.1f} times the pixel noise unexplained (1-2)"
         hints += ", for spheres moving out of the focal plane --set fit_size=true"
     print(

@@ -384,7 +384,7 @@ def unexplained_ratio(frame: np.ndarray, config: DetectConfig) -> float:
     differences of neighbouring pixels along rows (σ² = (1.4826 MAD)² / 2; the edges are too few to move it).
 
     Measured on rendered frames: 1.1–1.8 for bright disks in the focal plane (with uneven light or a textured plate
-    too), 10 for spheres moving out of the plane, 12 for gaussian spots, 24 for specular spheres (D estimated)."""
+    too), 10 for spheres moving out of the plane, 12.5 for gaussian spots, 24 for specular spheres (D estimated)."""
     image = np.ascontiguousarray(frame, dtype=np.float32)
     steps = np.diff(image, axis=1)
     mad = float(np.median(np.abs(steps - np.median(steps))))

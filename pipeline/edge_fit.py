@@ -46,7 +46,14 @@ import numpy as np
 TABLE_STEP_PX2 = 0.25
 """Spacing of the r² tables (px²): r changes by ≤ 0.007 px between entries at R ≈ 20 px."""
 FIT_HALF_WIDTH_PX = 2.0
-"""Half width of the annulus |r − R| each sphere is fitted on."""
+"""Half width of the annulus |r − R| each sphere is fitted on in the Gauss–Newton steps but the last, and searched
+for unexplained light (:func:`overlap_starts`)."""
+FINE_HALF_WIDTH_PX = 1.0
+FINE_AFTER_STEP_PX = 0.5
+"""Half width of the annulus of the last step, for a centre whose step before moved it less than
+:data:`FINE_AFTER_STEP_PX`: it holds 79 % of the 2-px annulus's position information (the error grows by 12 %) in
+half its pixels. A centre still further off (a cap at the frame's edge, a start beside an overlapping neighbour)
+would see its edge leave so narrow an annulus, and keeps the full one."""
 TRANSMITTANCE_REACH_PX = (4.0, 5.0)
 """A sphere's opacity is taken as 1 inside R − 4 px and 0 beyond R + 5 px (0.995 and 0.0013 for w = 1.5 px)."""
 CHORD_TOLERANCE_RADII = 0.5
@@ -313,16 +320,19 @@ def neighbours(xs, ys, reach):  # pragma: no cover - compiled
 
 
 @numba.njit(nogil=True, cache=True, fastmath=True)
-def _normal_equations(dx, dy, value, others, level, pixels, peak, plate, size, transparency, slope, scale, sums):
+def _normal_equations(
+    dx, dy, value, cover, glow, in_front, seen, behind, pixels, peak, plate, size, transparency, slope, scale, sums
+):
     # pragma: no cover - compiled
     """Fill ``sums`` with the normal equations of one sphere's annulus pixels (the first ``pixels`` of the buffers)
     for its (x, y, A, B, q): JᵀJ's upper triangle row by row, then Jᵀr, then Σr². One flat loop, so that it compiles
     to vector code.
 
-    The model is μ = A − (A − B m) T, m the plate's relative brightness at the pixel (``level``; 1 without a plate
-    map) and T the transmittance through this sphere and its neighbours. The sphere's profile is the table's at
-    ρ = √q r (q = (R/R_sphere)² = ``size``), so ∂μ/∂x = −c T_others q (α′/ρ)(ρ) (x − x_c) and
-    ∂μ/∂q = c T_others (α′/ρ)(ρ) r² / 2, c = A − B m; ∂μ/∂A = 1 − T, ∂μ/∂B = m T."""
+    The model is the composite μ = E + T_a [A α + (B P + E_b)(1 − α)] (:func:`_gather`): α the sphere's opacity, T_a
+    and E the transmittance and light of the neighbours in front of it (``cover``, ``glow``), P the plate's relative
+    brightness seen through the neighbours behind it and E_b their light (``seen``, ``behind``). The sphere's profile
+    is the table's at ρ = √q r (q = (R/R_sphere)² = ``size``), so ∂μ/∂x = −c T_a q (α′/ρ)(ρ) (x − x_c) and
+    ∂μ/∂q = c T_a (α′/ρ)(ρ) r² / 2, c = A − B P − E_b; ∂μ/∂A = T_a α, ∂μ/∂B = T_a (1 − α) P."""
     s00 = s01 = s02 = s03 = s04 = s11 = s12 = s13 = s14 = s22 = s23 = s24 = s33 = s34 = s44 = 0.0
     v0 = v1 = v2 = v3 = v4 = squares = 0.0
     for j in range(pixels):
@@ -330,15 +340,15 @@ def _normal_equations(dx, dy, value, others, level, pixels, peak, plate, size, t
         u = r2 * size * scale
         i = int(u)
         f = u - i
-        o = others[j]
-        t = o * (transparency[i] + (transparency[i + 1] - transparency[i]) * f)
-        contrast = peak - plate * level[j]
-        g = contrast * o * (slope[i] + (slope[i + 1] - slope[i]) * f)
-        residual = value[j] - (peak - contrast * t)
+        front = cover[j] if in_front else 1.0
+        t = transparency[i] + (transparency[i + 1] - transparency[i]) * f
+        contrast = peak - plate * seen[j] - behind[j]
+        g = contrast * front * (slope[i] + (slope[i + 1] - slope[i]) * f)
+        residual = value[j] - (glow[j] if in_front else 0.0) - front * (peak - contrast * t)
         jx = -g * size * dx[j]
         jy = -g * size * dy[j]
-        ja = 1.0 - t
-        jb = level[j] * t
+        ja = front * (1.0 - t)
+        jb = front * t * seen[j]
         jq = 0.5 * g * r2
         s00 += jx * jx
         s01 += jx * jy
@@ -385,16 +395,19 @@ def _normal_equations(dx, dy, value, others, level, pixels, peak, plate, size, t
 
 
 @numba.njit(nogil=True, cache=True, fastmath=True)
-def _shade(dx, dy, others, first, last, x_offset, y_offset, size, transparency, scale, end):  # pragma: no cover
-    """Multiply ``others`` of buffer pixels ``first`` … ``last`` − 1 by a neighbour's transparency; the neighbour sits
-    at (``x_offset``, ``y_offset``) from this sphere with size parameter ``size``, the table is 1 from index ``end``
-    on."""
+def _shade(dx, dy, through, light, first, last, x_offset, y_offset, size, amp, transparency, scale, end):
+    # pragma: no cover - compiled
+    """Composite a neighbour over buffer pixels ``first`` … ``last`` − 1: ``light`` ← A_n α_n + (1 − α_n) ``light``
+    and ``through`` ← (1 − α_n) ``through``; the neighbour sits at (``x_offset``, ``y_offset``) from this sphere
+    with size parameter ``size`` and peak ``amp``, the table is 1 from index ``end`` on."""
     for j in range(first, last):
         ex = dx[j] - x_offset
         ey = dy[j] - y_offset
         u = min((ex * ex + ey * ey) * size * scale, end)
         i = int(u)
-        others[j] *= transparency[i] + (transparency[i + 1] - transparency[i]) * (u - i)
+        t = transparency[i] + (transparency[i + 1] - transparency[i]) * (u - i)
+        through[j] *= t
+        light[j] = amp * (1.0 - t) + t * light[j]
 
 
 @numba.njit(nogil=True, cache=True, fastmath=True)
@@ -430,10 +443,10 @@ def _lens_rows(x_offset, y_offset, here, there):  # pragma: no cover - compiled
 
 @numba.njit(nogil=True, cache=True)
 def _buffers(radius):  # pragma: no cover - compiled
-    """Work arrays for :func:`_gather`: pixel offsets, values, neighbours' transmittance, row offsets and starts,
-    and the plate's relative brightness."""
-    lo = radius - FIT_HALF_WIDTH_PX
-    hi = radius + FIT_HALF_WIDTH_PX
+    """Work arrays for :func:`_gather`: per annulus pixel its offsets (dx, dy), value, and the composite of its
+    neighbours (cover, glow, seen, behind); per row its offset and first pixel."""
+    lo = radius / math.sqrt(SIZE_RANGE[1]) - FIT_HALF_WIDTH_PX
+    hi = radius / math.sqrt(SIZE_RANGE[0]) + FIT_HALF_WIDTH_PX
     rows = int(2 * hi) + 3
     capacity = int(math.pi * ((hi + 1.5) ** 2 - max(lo - 1.5, 0.0) ** 2)) + 4 * rows
     return (
@@ -441,24 +454,46 @@ def _buffers(radius):  # pragma: no cover - compiled
         np.empty(capacity),
         np.empty(capacity),
         np.empty(capacity),
+        np.empty(capacity),
+        np.empty(capacity),
+        np.empty(capacity),
         np.empty(rows),
         np.empty(rows + 1, dtype=np.int64),
-        np.empty(capacity),
     )
 
 
 @numba.njit(nogil=True, cache=True)
-def _gather(image, plate_map, m, xs, ys, sizes, starts, near, radius, transparency, stride, buffers):
+def bottom_first(starts, near, sizes):  # pragma: no cover - compiled
+    """Order each centre's neighbours (the CSR lists of :func:`neighbours`) from the farthest from the camera (the
+    largest size parameter q, the smallest image) to the nearest, in place: the order in which they composite."""
+    for m in range(starts.shape[0] - 1):
+        for i in range(starts[m] + 1, starts[m + 1]):
+            n = near[i]
+            k = i
+            while k > starts[m] and sizes[near[k - 1]] < sizes[n]:
+                near[k] = near[k - 1]
+                k -= 1
+            near[k] = n
+
+
+@numba.njit(nogil=True, cache=True)
+def _gather(image, plate_map, m, xs, ys, sizes, amps, starts, near, radius, half_width, transparency, stride, buffers):
     # pragma: no cover - compiled
-    """Copy sphere ``m``'s annulus |r − R| ≤ 2 px (every ``stride``-th row) into ``buffers``, with the plate's
-    transmittance through its neighbours, Π (1 − α_n), multiplied in over the rows each neighbour can reach, and the
-    plate's relative brightness from ``plate_map`` (1 where the map is 1 × 1). Returns the number of pixels."""
-    dx, dy, value, others, row_y, row_first, level = buffers
+    """Copy sphere ``m``'s annulus |r − R_m| ≤ ``half_width`` (R_m = R/√q its apparent radius; every ``stride``-th
+    row) into ``buffers``, with its neighbours
+    composited over the rows each can reach, in the order of ``near`` (:func:`bottom_first`). A neighbour with a
+    larger image than this sphere's (a smaller size parameter q) lies nearer the camera and in front of it: their
+    transmittance T_a and light E, composited over nothing, go to ``cover`` and ``glow``. The others lie behind
+    it (all of them, in the plane): the plate's relative brightness from ``plate_map`` (1 where the map is 1 × 1)
+    seen through them, P, goes to ``seen`` and their light E_b to ``behind`` — the pixel is E + T_a [A α + (B P +
+    E_b)(1 − α)] with this sphere's opacity α. Returns the number of pixels and whether any neighbour lies in front
+    (if none, ``cover`` and ``glow`` are left unset: T_a = 1 and E = 0)."""
+    dx, dy, value, cover, glow, seen, behind, row_y, row_first = buffers
     textured = plate_map.shape[0] == image.shape[0] and plate_map.shape[1] == image.shape[1]
     height, width = image.shape
-    outer = radius + TRANSMITTANCE_REACH_PX[1]
-    lo = radius - FIT_HALF_WIDTH_PX
-    hi = radius + FIT_HALF_WIDTH_PX
+    own = radius / math.sqrt(sizes[m])
+    lo = own - half_width
+    hi = own + half_width
     lo2 = lo * lo
     hi2 = hi * hi
     scale = 1.0 / TABLE_STEP_PX2
@@ -489,15 +524,16 @@ def _gather(image, plate_map, m, xs, ys, sizes, starts, near, radius, transparen
                 dx[pixels] = x - cx
                 dy[pixels] = yy
                 value[pixels] = image[y, x]
-                others[pixels] = 1.0
-                level[pixels] = plate_map[y, x] if textured else 1.0
+                seen[pixels] = plate_map[y, x] if textured else 1.0
+                behind[pixels] = 0.0
                 pixels += 1
     row_first[row_count] = pixels
+    in_front = False
     for i in range(starts[m], starts[m + 1]):
         n = near[i]
         x_offset = xs[n] - cx
         y_offset = ys[n] - cy
-        top, bottom = _lens_rows(x_offset, y_offset, hi, outer)
+        top, bottom = _lens_rows(x_offset, y_offset, hi, radius / math.sqrt(sizes[n]) + TRANSMITTANCE_REACH_PX[1])
         if top > bottom:
             continue
         k = 0
@@ -506,8 +542,43 @@ def _gather(image, plate_map, m, xs, ys, sizes, starts, near, radius, transparen
         first = row_first[k]
         while k < row_count and row_y[k] <= bottom:
             k += 1
-        _shade(dx, dy, others, first, row_first[k], x_offset, y_offset, sizes[n], transparency, scale, end)
-    return pixels
+        if sizes[n] < sizes[m]:
+            if not in_front:
+                cover[:pixels] = 1.0
+                glow[:pixels] = 0.0
+                in_front = True
+            _shade(
+                dx,
+                dy,
+                cover,
+                glow,
+                first,
+                row_first[k],
+                x_offset,
+                y_offset,
+                sizes[n],
+                amps[n],
+                transparency,
+                scale,
+                end,
+            )
+        else:
+            _shade(
+                dx,
+                dy,
+                seen,
+                behind,
+                first,
+                row_first[k],
+                x_offset,
+                y_offset,
+                sizes[n],
+                amps[n],
+                transparency,
+                scale,
+                end,
+            )
+    return pixels, in_front
 
 
 @numba.njit(nogil=True, cache=True)
@@ -526,14 +597,13 @@ def fit_edges(
     plate; each sphere's B then scales it.
     """
     count = xs.shape[0]
-    hi = radius + FIT_HALF_WIDTH_PX
-    outer = radius + TRANSMITTANCE_REACH_PX[1]
     scale = 1.0 / TABLE_STEP_PX2
     buffers = _buffers(radius)
-    dx, dy, value, others, level = buffers[0], buffers[1], buffers[2], buffers[3], buffers[6]
+    dx, dy, value, cover, glow, seen, behind = buffers[:7]
     sums = np.zeros(21)
     old_x = np.empty(count)
     old_y = np.empty(count)
+    old_peaks = np.empty(count)
     old_sizes = np.empty(count)
     unknowns = 5 if fit_size else 4
     normal = np.zeros((unknowns, unknowns))
@@ -541,20 +611,38 @@ def fit_edges(
     lower = np.zeros((unknowns, unknowns))
     step = np.zeros(unknowns)
     column = np.zeros(unknowns)
+    moved = np.full(count, np.inf)  # each centre's last step, px
     for step_index in range(steps):
         # All steps but the last use every third row: they need only bring the centres close.
         stride = COARSE_STRIDE if step_index < steps - 1 else 1
-        starts, near = neighbours(xs, ys, hi + outer)
+        largest = radius / math.sqrt(sizes.min())  # the largest apparent radius
+        starts, near = neighbours(xs, ys, 2.0 * largest + FIT_HALF_WIDTH_PX + TRANSMITTANCE_REACH_PX[1])
+        if fit_size:
+            bottom_first(starts, near, sizes)
         old_x[:] = xs
         old_y[:] = ys
+        old_peaks[:] = peaks_
         old_sizes[:] = sizes
         for m in range(count):
             if not active[m]:
                 continue
             cx = old_x[m]
             cy = old_y[m]
-            pixels = _gather(
-                image, plate_map, m, old_x, old_y, old_sizes, starts, near, radius, transparency, stride, buffers
+            pixels, in_front = _gather(
+                image,
+                plate_map,
+                m,
+                old_x,
+                old_y,
+                old_sizes,
+                old_peaks,
+                starts,
+                near,
+                radius,
+                FINE_HALF_WIDTH_PX if step_index == steps - 1 and moved[m] < FINE_AFTER_STEP_PX else FIT_HALF_WIDTH_PX,
+                transparency,
+                stride,
+                buffers,
             )
             if pixels <= 10:
                 ep[m] = np.inf
@@ -562,7 +650,22 @@ def fit_edges(
             peak = peaks_[m]
             plate = plates[m]
             _normal_equations(
-                dx, dy, value, others, level, pixels, peak, plate, old_sizes[m], transparency, slope, scale, sums
+                dx,
+                dy,
+                value,
+                cover,
+                glow,
+                in_front,
+                seen,
+                behind,
+                pixels,
+                peak,
+                plate,
+                old_sizes[m],
+                transparency,
+                slope,
+                scale,
+                sums,
             )
             k = 0
             for i in range(5):
@@ -578,6 +681,7 @@ def fit_edges(
                 continue
             xs[m] = cx + min(max(step[0], -1.0), 1.0)
             ys[m] = cy + min(max(step[1], -1.0), 1.0)
+            moved[m] = math.hypot(xs[m] - cx, ys[m] - cy)
             peaks_[m] += step[2]
             plates[m] += step[3]
             if fit_size:
@@ -766,7 +870,7 @@ def overlap_starts(image, plate_map, x, y, peak, plates, sizes, noise, keep, rad
     outer = radius + TRANSMITTANCE_REACH_PX[1]
     scale = 1.0 / TABLE_STEP_PX2
     buffers = _buffers(radius)
-    dx, dy, value, others, level = buffers[0], buffers[1], buffers[2], buffers[3], buffers[6]
+    dx, dy, value, cover, glow, seen, behind = buffers[:7]
     starts = np.zeros(1, dtype=np.int64)
     near = np.zeros(0, dtype=np.int64)
     have_neighbours = False
@@ -776,15 +880,21 @@ def overlap_starts(image, plate_map, x, y, peak, plates, sizes, noise, keep, rad
             continue
         if not have_neighbours:  # found once, for the first misfit of the frame
             starts, near = neighbours(x, y, hi + outer)
+            bottom_first(starts, near, sizes)
             have_neighbours = True
-        pixels = _gather(image, plate_map, m, x, y, sizes, starts, near, radius, transparency, 1, buffers)
+        pixels, in_front = _gather(
+            image, plate_map, m, x, y, sizes, peak, starts, near, radius, FIT_HALF_WIDTH_PX, transparency, 1, buffers
+        )
         sx = sy = 0.0
         count = 0
         for j in range(pixels):
             u = (dx[j] * dx[j] + dy[j] * dy[j]) * sizes[m] * scale
             i = int(u)
             own = transparency[i] + (transparency[i + 1] - transparency[i]) * (u - i)
-            if value[j] - (peak[m] - (peak[m] - plates[m] * level[j]) * others[j] * own) > 0.5 * contrast:
+            model = peak[m] - (peak[m] - plates[m] * seen[j] - behind[j]) * own
+            if in_front:
+                model = glow[j] + cover[j] * model
+            if value[j] - model > 0.5 * contrast:
                 sx += dx[j]
                 sy += dy[j]
                 count += 1
@@ -813,6 +923,94 @@ def overlap_starts(image, plate_map, x, y, peak, plates, sizes, noise, keep, rad
 
 
 @numba.njit(nogil=True, cache=True)
+def uncovered_starts(small, level, factor, x, y, keep, taken_x, taken_y, radius):  # pragma: no cover - compiled
+    """Starts for spheres whose light no kept fit explains, from the shrunk frame ``small`` (blocks of ``factor``
+    px): its pixels above ``level`` farther than R + 1 px from every kept centre are light no fit accounts for. The
+    one deepest inside such light (its distance to the nearest pixel that is not, at least R/4) is a start, and so on
+    down, none within 0.6 D of another or of a start already ``taken``, nor within R/2 of the frame's edge (caps
+    beyond the edge are :func:`border_caps`'). A start within 0.9 D of a kept centre lies on the visible part of a
+    sphere that centre's sphere partly hides: it moves out to 0.9 D along the line between them (projections overlap
+    down to ≈ 0.8 D), and is dropped if it then lies within 0.7 D of a kept centre.
+
+    In a cluster of overlapping projections a sphere may get no candidate of its own (the distance transform of the
+    union of its disks peaks between them); the fits of the others uncover it."""
+    height, width = small.shape
+    offset = 0.5 * (factor - 1)
+    bright = small > level
+    cut = (radius + 1.0) / factor
+    cut2 = cut * cut
+    kept = np.flatnonzero(keep)
+    for m in kept:
+        cx = (x[m] - offset) / factor
+        cy = (y[m] - offset) / factor
+        for row in range(max(0, math.ceil(cy - cut)), min(height - 1, math.floor(cy + cut)) + 1):
+            for column in range(max(0, math.ceil(cx - cut)), min(width - 1, math.floor(cx + cut)) + 1):
+                if (column - cx) ** 2 + (row - cy) ** 2 <= cut2:
+                    bright[row, column] = False
+    reach = int(radius / factor) + 2
+    depth_rows = []
+    depth_columns = []
+    depths = []
+    minimum = 0.25 * radius / factor
+    for row in range(height):
+        for column in range(width):
+            if not bright[row, column]:
+                continue
+            nearest2 = float(reach * reach)
+            for r in range(row - reach, row + reach + 1):
+                for c in range(column - reach, column + reach + 1):
+                    d2 = float((r - row) ** 2 + (c - column) ** 2)
+                    if d2 < nearest2 and (r < 0 or r >= height or c < 0 or c >= width or not bright[r, c]):
+                        nearest2 = d2
+            depth = math.sqrt(nearest2)
+            if depth >= minimum:
+                depth_rows.append(row)
+                depth_columns.append(column)
+                depths.append(depth)
+    found_x = []
+    found_y = []
+    if len(depths) == 0:
+        return np.array(found_x, dtype=np.float64), np.array(found_y, dtype=np.float64)
+    order = np.argsort(-np.array(depths))
+    apart2 = (1.2 * radius) ** 2
+    margin = 0.5 * radius
+    full_height, full_width = height * factor, width * factor
+    for k in order:
+        px = depth_columns[k] * factor + offset
+        py = depth_rows[k] * factor + offset
+        nearest = -1
+        nearest2 = (1.8 * radius) ** 2
+        for m in kept:
+            d2 = (x[m] - px) ** 2 + (y[m] - py) ** 2
+            if d2 < nearest2:
+                nearest = m
+                nearest2 = d2
+        if nearest >= 0:
+            length = math.sqrt(nearest2)
+            px = x[nearest] + 1.8 * radius * (px - x[nearest]) / length
+            py = y[nearest] + 1.8 * radius * (py - y[nearest]) / length
+        if not (margin <= px <= full_width - 1 - margin and margin <= py <= full_height - 1 - margin):
+            continue
+        close = False
+        for m in kept:
+            if (x[m] - px) ** 2 + (y[m] - py) ** 2 < (1.4 * radius) ** 2:
+                close = True
+                break
+        for n in range(len(found_x)):
+            if (found_x[n] - px) ** 2 + (found_y[n] - py) ** 2 < apart2:
+                close = True
+                break
+        for n in range(taken_x.shape[0]):
+            if (taken_x[n] - px) ** 2 + (taken_y[n] - py) ** 2 < apart2:
+                close = True
+                break
+        if not close:
+            found_x.append(px)
+            found_y.append(py)
+    return np.array(found_x, dtype=np.float64), np.array(found_y, dtype=np.float64)
+
+
+@numba.njit(nogil=True, cache=True)
 def disc_mean(image, cx, cy, reach):  # pragma: no cover - compiled
     """Mean of the pixels within ``reach`` of (cx, cy); −inf if none is in the frame."""
     height, width = image.shape
@@ -827,7 +1025,23 @@ def disc_mean(image, cx, cy, reach):  # pragma: no cover - compiled
 
 
 @numba.njit(nogil=True, cache=True)
-def refine(image, plate_map, xs, ys, plate, top, radius, transparency, slope, steps, fit_size, area):
+def _reached(x, y, chosen, radius):  # pragma: no cover - compiled
+    """The ``chosen`` spheres and those whose annulus (with its neighbours' reach) one of them reaches."""
+    reached = chosen.copy()
+    reach2 = (2.0 * radius + FIT_HALF_WIDTH_PX + TRANSMITTANCE_REACH_PX[1]) ** 2
+    picked = np.flatnonzero(chosen)
+    for m in range(x.shape[0]):
+        for h in picked:
+            if (x[m] - x[h]) ** 2 + (y[m] - y[h]) ** 2 < reach2:
+                reached[m] = True
+                break
+    return reached
+
+
+@numba.njit(nogil=True, cache=True)
+def refine(
+    image, small, level, factor, plate_map, xs, ys, plate, top, radius, transparency, slope, steps, fit_size, area
+):
     # pragma: no cover - compiled
     """From candidate centres to the table of one frame: chord starts, caps at the frame's edge, the edge fit, a
     second fit with the spheres found hidden in another's blob (:func:`overlap_starts`) if any, and the rows
@@ -878,10 +1092,44 @@ def refine(image, plate_map, xs, ys, plate, top, radius, transparency, slope, st
             noise,
         )
     keep = _converged(x, y, peak, plates, ep, start_x, start_y, radius)
+    # In a cluster of overlapping projections the chords may cross other spheres' edges and start a fit on no
+    # sphere: such a fit that failed starts again from its candidate, with the spheres around it.
+    retry = np.zeros(count, dtype=np.bool_)
+    for m in range(xs.shape[0]):
+        if not keep[m] and not held[m] and (x[m] - candidate_x[m]) ** 2 + (y[m] - candidate_y[m]) ** 2 > 1.0:
+            retry[m] = True
+            x[m] = start_x[m] = candidate_x[m]
+            y[m] = start_y[m] = candidate_y[m]
+            peak[m] = top
+            plates[m] = plate
+            sizes[m] = 1.0
+    if retry.any():
+        fit_edges(
+            image,
+            plate_map,
+            x,
+            y,
+            peak,
+            plates,
+            sizes,
+            fit_size,
+            transparency,
+            slope,
+            radius,
+            steps + HELD_STEPS,
+            _reached(x, y, retry, radius),
+            ep,
+            noise,
+        )
+        keep = _converged(x, y, peak, plates, ep, start_x, start_y, radius)
     hidden_x, hidden_y = overlap_starts(image, plate_map, x, y, peak, plates, sizes, noise, keep, radius, transparency)
+    chord_starts(image, hidden_x, hidden_y, half, radius, 2)
+    uncovered_x, uncovered_y = uncovered_starts(small, level, factor, x, y, keep, hidden_x, hidden_y, radius)
+    hidden_x = np.concatenate((hidden_x, uncovered_x))
+    hidden_y = np.concatenate((hidden_y, uncovered_y))
     if hidden_x.shape[0]:
-        chord_starts(image, hidden_x, hidden_y, half, radius, 2)
         extra = hidden_x.shape[0]
+        settled = (x.copy(), y.copy(), peak.copy(), plates.copy(), sizes.copy(), ep.copy(), noise.copy(), keep.copy())
         x = np.concatenate((x, hidden_x))
         y = np.concatenate((y, hidden_y))
         start_x = np.concatenate((start_x, hidden_x))
@@ -894,15 +1142,24 @@ def refine(image, plate_map, xs, ys, plate, top, radius, transparency, slope, st
         ep = np.concatenate((ep, np.full(extra, np.inf)))
         noise = np.concatenate((noise, np.full(extra, np.inf)))
         # Refit the hidden spheres and those whose annulus they reach; the others are settled.
-        near = np.zeros(count + extra, dtype=np.bool_)
-        reach2 = (2.0 * radius + FIT_HALF_WIDTH_PX + TRANSMITTANCE_REACH_PX[1]) ** 2
-        for m in range(count + extra):
-            for h in range(extra):
-                if (x[m] - hidden_x[h]) ** 2 + (y[m] - hidden_y[h]) ** 2 < reach2:
-                    near[m] = True
-                    break
+        new = np.concatenate((np.zeros(count, dtype=np.bool_), np.ones(extra, dtype=np.bool_)))
+        near = _reached(x, y, new, radius)
         fit_edges(
-            image, plate_map, x, y, peak, plates, sizes, fit_size, transparency, slope, radius, steps, near, ep, noise
+            image,
+            plate_map,
+            x,
+            y,
+            peak,
+            plates,
+            sizes,
+            fit_size,
+            transparency,
+            slope,
+            radius,
+            steps + HELD_STEPS,
+            near,
+            ep,
+            noise,
         )
         keep = _converged(x, y, peak, plates, ep, start_x, start_y, radius)
         # A hidden sphere must fit about as well as the frame's others (its ep is larger, part of its edge being
@@ -911,6 +1168,14 @@ def refine(image, plate_map, xs, ys, plate, top, radius, transparency, slope, st
         for m in range(count, count + extra):
             keep[m] = keep[m] and noise[m] <= HIDDEN_NOISE_FACTOR * typical_noise and ep[m] <= 3.0 * typical_ep
             keep[m] = keep[m] and disc_mean(image, x[m], y[m], 0.5 * radius) > plates[m] + 0.75 * (peak[m] - plates[m])
+        # The spheres refitted beside a start found wanting were fitted against a sphere that is not there.
+        rejected = new & ~keep
+        if rejected.any():
+            spoiled = _reached(x, y, rejected, radius)
+            for m in range(count):
+                if spoiled[m]:
+                    x[m], y[m], peak[m], plates[m] = settled[0][m], settled[1][m], settled[2][m], settled[3][m]
+                    sizes[m], ep[m], noise[m], keep[m] = settled[4][m], settled[5][m], settled[6][m], settled[7][m]
     drop_duplicates(x, y, ep, keep, radius)
     kept = np.flatnonzero(keep)
     size, ecc = moments(image, x[kept], y[kept], plates[kept], radius)
@@ -969,10 +1234,9 @@ class EdgeFitLocator:
         # ∫ I 2πr dr = π R² + π³ w² / 12 (Sommerfeld's expansion of the tanh edge).
         self.area = math.pi * self.radius**2 + math.pi**3 * edge_width_px**2 / 12.0
 
-    def candidates(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float] | None:
-        """Candidate centres (x, y) of one grey frame (module docstring, step 1) and its plate and sphere levels;
-        None for a uniform frame."""
-        small = shrink(frame, self.factor)
+    def candidates(self, small: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float] | None:
+        """Candidate centres (x, y) of one grey frame, given shrunk by :attr:`factor` (module docstring, step 1), and
+        its plate and sphere levels; None for a uniform frame."""
         plate, top = levels(small)
         if not top > plate:
             return None
@@ -985,7 +1249,8 @@ class EdgeFitLocator:
 
     def locate_array(self, frame: np.ndarray) -> np.ndarray:
         """Every sphere of one grey frame as rows (x, y, mass, size, ecc, signal, ep); all finite."""
-        found = self.candidates(frame)
+        small = shrink(frame, self.factor)
+        found = self.candidates(small)
         if found is None:
             return np.zeros((0, 7))
         xs, ys, plate, top = found
@@ -993,6 +1258,9 @@ class EdgeFitLocator:
             raise ValueError(f"a frame of {frame.shape} against a plate map of {self.plate_map.shape}")
         return refine(
             frame,
+            small,
+            plate + self.threshold * (top - plate),
+            self.factor,
             self.plate_map,
             xs,
             ys,

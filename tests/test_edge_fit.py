@@ -36,7 +36,9 @@ def test_the_opacity_table_is_the_ideal_particle_averaged_over_a_pixel():
 
 
 def test_fitting_each_size_places_an_overlapping_pair_at_different_heights():
-    # Spheres at the bottom and the top of the gap look 1.4 % different in size; their projections overlap at 0.82 D.
+    # Spheres at the bottom and the top of the gap look 1.4 % different in size and 11 % in brightness, and the upper
+    # hides part of the lower; their projections overlap at 0.82 D. With each size fitted, the sizes also tell which
+    # lies in front, and the pair is composited in that order.
     d = small_scene().diameter_px
     xs, ys = np.array([250.3, 250.3 + 0.82 * d]), np.array([260.7, 262.1])
     image = _render(FrameInput(xs, ys, np.zeros(2), np.zeros(2), np.array([0.6, 1.3])), "effects.out_of_plane=true")
@@ -46,7 +48,7 @@ def test_fitting_each_size_places_an_overlapping_pair_at_different_heights():
         assert len(table) == 2
         found = table.sort_values("x")[["x", "y"]].to_numpy()
         errors[fit_size] = np.abs(found - np.column_stack([xs, ys])).max()
-    assert errors[True] < 0.02 < 0.05 < errors[False], errors
+    assert errors[True] < 0.01 and errors[False] > 3.0 * errors[True], errors
 
 
 def test_detect_runs_the_chosen_method_on_the_chosen_threads(movie, tmp_path):

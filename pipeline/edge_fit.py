@@ -810,14 +810,37 @@ def levels(image: np.ndarray) -> tuple[float, float]:
     return float(low), float(high)
 
 
+@numba.njit(nogil=True, cache=True)
+def _block_sums(frame, factor):  # pragma: no cover - compiled
+    """Sums over ``factor`` × ``factor`` blocks (a partial block at the far edges is dropped): each block row's
+    lines added first (a loop the compiler vectorizes), then each line's groups of ``factor``."""
+    rows, columns = frame.shape[0] // factor, frame.shape[1] // factor
+    out = np.empty((rows, columns), dtype=np.float32)
+    line = np.empty(columns * factor, dtype=np.float32)
+    for r in range(rows):
+        line[:] = 0.0
+        for k in range(factor):
+            source = frame[r * factor + k]
+            for x in range(columns * factor):
+                line[x] += source[x]
+        for c in range(columns):
+            total = np.float32(0.0)
+            for j in range(factor):
+                total += line[c * factor + j]
+            out[r, c] = total
+    return out
+
+
 def shrink(frame: np.ndarray, factor: int) -> np.ndarray:
-    """The frame averaged over ``factor`` × ``factor`` blocks (a partial block at the far edges is dropped)."""
+    """The frame averaged over ``factor`` × ``factor`` blocks (a partial block at the far edges is dropped), rounded
+    back to the frame's integer type (float32 for float frames)."""
     if factor == 1:
         return frame
-    rows, columns = frame.shape[0] // factor, frame.shape[1] // factor
-    source = frame[: rows * factor, : columns * factor]
-    source = source if source.dtype != np.float64 else source.astype(np.float32)
-    return cv2.resize(source, (columns, rows), interpolation=cv2.INTER_AREA)
+    means = _block_sums(frame, factor)
+    means *= np.float32(1.0 / (factor * factor))
+    if frame.dtype.kind in "ui":
+        return np.rint(means, out=means).astype(frame.dtype)
+    return means
 
 
 def separation_kernel(radius_px: int) -> np.ndarray:

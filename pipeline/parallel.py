@@ -18,33 +18,50 @@ def default_workers() -> int:
 
 
 def ordered_map(
-    function: Callable[[Item], Result], items: Iterable[Item], workers: int | None = None, lookahead: int = 2
+    function: Callable[[Item], Result],
+    items: Iterable[Item],
+    workers: int | None = None,
+    lookahead: int = 2,
+    batch: int = 4,
 ) -> Iterator[Result]:
     """``function`` of each item on ``workers`` threads, yielded in the order of ``items``.
 
-    Items are drawn from ``items`` in the calling thread (a movie decodes there, beside the workers) and at most
-    ``lookahead`` × ``workers`` are in flight, so memory stays bounded. If drawing an item raises, the results of
-    the items drawn before it are yielded first, then the error is raised.
+    Items are drawn from ``items`` in the calling thread (a movie decodes there, beside the workers) and handed to
+    the workers ``batch`` at a time: a task per item costs a thread hand-over per frame, which took a sixth of the
+    fast detector's rate on two cores. At most ``lookahead`` × ``workers`` batches are in flight, so memory stays
+    bounded. If drawing an item raises, the results of the items drawn before it are yielded first, then the error
+    is raised.
     """
     workers = workers or default_workers()
     if workers == 1:
         for item in items:
             yield function(item)
         return
+
+    def run(chunk: list[Item]) -> list[Result]:
+        return [function(item) for item in chunk]
+
     source = iter(items)
     with ThreadPoolExecutor(max_workers=workers) as pool:
         pending: deque = deque()
-        while True:
+        failure: Exception | None = None
+        while failure is None:
+            chunk: list[Item] = []
             try:
-                item = next(source)
+                for _ in range(batch):
+                    chunk.append(next(source))
             except StopIteration:
+                pass
+            except Exception as error:
+                failure = error
+            if not chunk:
                 break
-            except Exception:
-                while pending:
-                    yield pending.popleft().result()
-                raise
-            pending.append(pool.submit(function, item))
+            pending.append(pool.submit(run, chunk))
+            if len(chunk) < batch:
+                break
             if len(pending) > lookahead * workers:
-                yield pending.popleft().result()
+                yield from pending.popleft().result()
         while pending:
-            yield pending.popleft().result()
+            yield from pending.popleft().result()
+        if failure is not None:
+            raise failure

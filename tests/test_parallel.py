@@ -34,7 +34,7 @@ def test_items_drawn_before_a_failure_are_delivered_then_the_failure_raised():
     assert delivered == [100, 101, 102, 103, 104]
 
 
-def test_at_most_lookahead_times_workers_items_are_in_flight():
+def test_at_most_lookahead_times_workers_batches_are_in_flight():
     drawn = []
 
     def items():
@@ -43,7 +43,7 @@ def test_at_most_lookahead_times_workers_items_are_in_flight():
             yield index
 
     consumed = 0
-    for _ in ordered_map(lambda item: item, items(), workers=2, lookahead=2):
+    for _ in ordered_map(lambda item: item, items(), workers=2, lookahead=2, batch=3):
         consumed += 1
-        assert len(drawn) - consumed <= 2 * 2 + 1
+        assert len(drawn) - consumed <= (2 * 2 + 1) * 3
     assert consumed == 100

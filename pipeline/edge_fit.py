@@ -2,8 +2,8 @@
 
 The ideal particle I(r) = [1 − tanh((r − R)/w)]/2 (the model of the authors' lab, see :mod:`pipeline.detect`) carries
 all information about its centre in its edge: the Fisher information density ∝ (∂I/∂r)², 97.6 % of which lies within
-|r − R| < 2 px for w = 1.5 px. So each sphere is fitted on that annulus alone, a few hundred pixels instead of the
-whole frame, and all the work is in compiled loops over them:
+|r − R| < 2 px for w = 1.5 px (77.5 % within 1 px). So each sphere is fitted on that annulus alone, a few hundred
+pixels instead of the whole frame, and all the work is in compiled loops over them:
 
 1. **Candidates** on the frame shrunk by an integer factor s = ⌊D/10⌋ (area averaging, so D/s ≈ 10 px) and
    thresholded at the fraction ``threshold`` of the way from the plate to the sphere level (the 5th and 99.5th
@@ -19,17 +19,26 @@ whole frame, and all the work is in compiled loops over them:
    overlapping neighbour's image: it goes back to its candidate and gets :data:`HELD_STEPS` more steps
    (:func:`keep_apart`). Caps of spheres whose centre lies beyond the frame's edge are added from the runs of
    bright pixels along the edge (:func:`border_caps`).
-3. **Fit.** Pixels are modelled as μ = A − (A − B) T with T = Π_m (1 − α_m) the plate's transmittance through
-   every sphere m near the pixel (for the ideal disk, whose brightness is its opacity, this composite does not depend
-   on the order in which spheres are drawn), α the pixel-area average of I (the 2-D box of variance 1/12 px² per
-   axis, to second order: α = I + (I″ + I′/r)/24), tabulated in r². Each Gauss–Newton step gathers every sphere's
-   annulus and its neighbours' transmittance over it at their centres before the step (block Jacobi), then solves
-   the normal equations of its centre, its peak A and its local plate level B (which absorbs slow illumination
-   gradients; over a textured plate, B scales the plate map m(x, y) of :func:`pipeline.detect.estimate_plate`, and
-   μ = A − (A − B m) T) — and, with ``fit_size``, of its apparent radius. Steps are clipped to 1 px.
+3. **Fit.** Each pixel is the plate B m(x, y) with the spheres near it composited over it from the farthest to the
+   nearest, C ← A_n α_n + (1 − α_n) C, α the pixel-area average of I (the 2-D box of variance 1/12 px² per axis, to
+   second order: α = I + (I″ + I′/r)/24), tabulated in r², A_n a sphere's peak and m the plate map of
+   :func:`pipeline.detect.estimate_plate` (1 on an even plate). In the plane all spheres lie at one depth; with
+   ``fit_size`` (out of the plane), the sphere with the larger image lies nearer the camera and hides the other
+   where they overlap. For one sphere with its neighbours held, the pixel is E + T_a [A α + (B P + E_b)(1 − α)]
+   (:func:`_gather`): T_a and E the transmittance and light of the neighbours in front, P and E_b the plate seen
+   through those behind and their light — for equally bright neighbours in one plane, A − (A − B m) Π (1 − α_n).
+   Each Gauss–Newton step gathers every sphere's annulus with its neighbours at their centres, sizes and peaks before
+   the step (block Jacobi), then solves the normal equations of its centre, its peak A and its local plate level B
+   (which absorbs slow illumination gradients) — and, with ``fit_size``, of its apparent radius, about which its
+   annulus is then taken. Steps are clipped to 1 px; all but the last use every :data:`COARSE_STRIDE`-th row, and
+   the last narrows the annulus to :data:`FINE_HALF_WIDTH_PX` about a centre that is already close. A fit that
+   failed from its chord start (in a cluster of overlapping projections a chord may cross other spheres' edges)
+   starts again from its candidate.
 4. **Hidden spheres.** A sphere whose projection overlaps another's beyond what the candidates separate leaves light
-   the fit cannot explain; :func:`overlap_starts` turns it into a start, and it and the spheres it reaches are
-   fitted again.
+   the fit cannot explain: in the annulus of the sphere that hides it (:func:`overlap_starts`) and in the shrunk
+   frame beyond every fitted disk (:func:`uncovered_starts`). Each such place becomes a start, and it and the spheres
+   it reaches are fitted again; a start that does not fit as well as the frame's spheres is dropped, and the spheres
+   refitted beside it go back to their fits before.
 5. **Uncertainty.** ``ep`` = √(σ̂² [(JᵀJ)⁻¹]_xx,yy averaged), σ̂² the residual variance over the annulus.
 
 Units: pixels, origin at the centre of pixel (0, 0), x to the right, y down; levels in the frame's digital numbers.
@@ -70,9 +79,12 @@ MISFIT_FACTOR = 2.0
 MISFIT_CONTRAST = 0.1
 """A fit whose annulus residual exceeds :data:`MISFIT_FACTOR` times the frame's median, or :data:`MISFIT_CONTRAST`
 times its own contrast, is looked at for a hidden sphere."""
-HIDDEN_NOISE_FACTOR = 4.0
-"""A sphere found hidden in another's blob is kept if its annulus residual is at most this many times the frame's
-median: the pair's overlap is modelled only approximately (a product of transmittances, one brightness each)."""
+HIDDEN_NOISE_FACTOR = 6.0
+HIDDEN_EP_FACTOR = 10.0
+"""A sphere found hidden is kept if its annulus residual is at most :data:`HIDDEN_NOISE_FACTOR` times the frame's
+median and its ``ep`` at most :data:`HIDDEN_EP_FACTOR` times the median ``ep``: part of its edge is hidden, and in a
+cluster of overlapping projections out of the plane its neighbours' fits are still settling (at 4 and 3 times,
+1.3 % of such spheres were lost; a start in a gap between spheres is told by its dark middle, :func:`disc_mean`)."""
 NONE = -1.0e30
 """Marks a crossing not found (NaN tests do not survive fastmath)."""
 
@@ -1066,8 +1078,9 @@ def refine(
     image, small, level, factor, plate_map, xs, ys, plate, top, radius, transparency, slope, steps, fit_size, area
 ):
     # pragma: no cover - compiled
-    """From candidate centres to the table of one frame: chord starts, caps at the frame's edge, the edge fit, a
-    second fit with the spheres found hidden in another's blob (:func:`overlap_starts`) if any, and the rows
+    """From candidate centres to the table of one frame: chord starts, caps at the frame's edge, the edge fit, the
+    failed fits again from their candidates, a second fit with the spheres found hidden (:func:`overlap_starts`,
+    :func:`uncovered_starts` on ``small``, the frame shrunk by ``factor``, above ``level``) if any, and the rows
     (x, y, mass, size, ecc, signal, ep) of the spheres that converged, all finite.
 
     A fit is dropped if it is not finite, its normal equations were singular, its peak is not above its plate, or
@@ -1145,6 +1158,11 @@ def refine(
             noise,
         )
         keep = _converged(x, y, peak, plates, ep, start_x, start_y, radius)
+    # Only the fits kept serve as neighbours from here on.
+    kept = np.flatnonzero(keep)
+    x, y, start_x, start_y = x[kept], y[kept], start_x[kept], start_y[kept]
+    peak, plates, sizes, ep, noise, keep = peak[kept], plates[kept], sizes[kept], ep[kept], noise[kept], keep[kept]
+    count = kept.shape[0]
     hidden_x, hidden_y = overlap_starts(image, plate_map, x, y, peak, plates, sizes, noise, keep, radius, transparency)
     chord_starts(image, hidden_x, hidden_y, half, radius, 2)
     uncovered_x, uncovered_y = uncovered_starts(small, level, factor, x, y, keep, hidden_x, hidden_y, radius)
@@ -1189,7 +1207,9 @@ def refine(
         # hidden); a start sent into a gap by light from elsewhere (a cap at the frame's edge, say) does not.
         # Its middle must be bright, too: a fit that settles in a gap between spheres can match their edges.
         for m in range(count, count + extra):
-            keep[m] = keep[m] and noise[m] <= HIDDEN_NOISE_FACTOR * typical_noise and ep[m] <= 3.0 * typical_ep
+            keep[m] = (
+                keep[m] and noise[m] <= HIDDEN_NOISE_FACTOR * typical_noise and ep[m] <= HIDDEN_EP_FACTOR * typical_ep
+            )
             keep[m] = keep[m] and disc_mean(image, x[m], y[m], 0.5 * radius) > plates[m] + 0.75 * (peak[m] - plates[m])
         # The spheres refitted beside a start found wanting were fitted against a sphere that is not there.
         rejected = new & ~keep

@@ -10,11 +10,20 @@ from scipy.spatial import cKDTree
 
 from pipeline.cli import main
 from pipeline.detect import FastLocator, FlatFielded, estimate_illumination, estimate_plate, make_locator
-from pipeline.edge_fit import TABLE_STEP_PX2, TRANSMITTANCE_REACH_PX, opacity_tables
+from pipeline.edge_fit import (
+    TABLE_STEP_PX2,
+    TRANSMITTANCE_REACH_PX,
+    bottom_first,
+    neighbours,
+    opacity_tables,
+    shrink,
+    shrink_factor,
+    uncovered_starts,
+)
 from synthetic.render import Camera, FrameInput, frame_inputs
 from synthetic.simulate import simulate
 from tests.conftest import small_scene
-from tests.test_detect import _render, config
+from tests.test_detect import _pairs, _render, config
 
 
 def test_the_opacity_table_is_the_ideal_particle_averaged_over_a_pixel():
@@ -49,6 +58,46 @@ def test_fitting_each_size_places_an_overlapping_pair_at_different_heights():
         found = table.sort_values("x")[["x", "y"]].to_numpy()
         errors[fit_size] = np.abs(found - np.column_stack([xs, ys])).max()
     assert errors[True] < 0.01 and errors[False] > 3.0 * errors[True], errors
+
+
+def test_light_no_kept_fit_explains_becomes_a_start():
+    # Three spheres; the fits kept account for two of them. One start appears, on the third, and none elsewhere;
+    # with the third overlapping a kept sphere at 0.85 D, the start lies on its visible crescent.
+    d = small_scene().diameter_px
+    r = d / 2
+    factor = shrink_factor(d)
+    for gap in (1.3, 0.85):
+        xs = np.array([150.0, 150.0 + 1.3 * d, 150.0 + (1.3 + gap) * d])
+        ys = np.array([200.0, 201.0, 199.5])
+        image = _render(_pairs(xs, ys)).astype(np.float64)
+        small = shrink(image, factor)
+        level = 0.5 * (float(small.min()) + float(small.max()))
+        keep = np.array([True, True])
+        none = np.zeros(0)
+        found_x, found_y = uncovered_starts(small, level, factor, xs[:2], ys[:2], keep, none, none, r)
+        assert len(found_x) == 1, (gap, found_x, found_y)
+        if gap > 1.0:  # free: the start lies on the sphere, to the shrunk frame's pixel
+            assert np.hypot(found_x[0] - xs[2], found_y[0] - ys[2]) < factor
+        else:  # on the visible crescent, at least 0.9 D from the kept sphere that hides part of it
+            assert np.hypot(found_x[0] - xs[1], found_y[0] - ys[1]) >= 0.9 * d - 1e-9
+            assert np.hypot(found_x[0] - xs[2], found_y[0] - ys[2]) < 0.15 * d
+        # A start already taken there, or a kept fit on the third sphere, leaves nothing to start.
+        taken = uncovered_starts(small, level, factor, xs[:2], ys[:2], keep, xs[2:], ys[2:], r)[0]
+        explained = uncovered_starts(small, level, factor, xs, ys, np.ones(3, dtype=bool), none, none, r)[0]
+        assert len(taken) == 0 and len(explained) == 0
+
+
+def test_neighbours_are_ordered_from_the_farthest_from_the_camera():
+    rng = np.random.default_rng(3)
+    xs, ys = rng.uniform(0, 100, 60), rng.uniform(0, 100, 60)
+    sizes = rng.uniform(0.85, 1.2, 60)  # q = (R / R_sphere)²: the larger q, the smaller the image, the farther
+    starts, near = neighbours(xs, ys, 30.0)
+    before = [sorted(near[starts[m] : starts[m + 1]]) for m in range(60)]
+    bottom_first(starts, near, sizes)
+    for m in range(60):
+        listed = near[starts[m] : starts[m + 1]]
+        assert sorted(listed) == before[m]
+        assert np.all(np.diff(sizes[listed]) <= 0)
 
 
 def test_detect_runs_the_chosen_method_on_the_chosen_threads(movie, tmp_path):

@@ -492,14 +492,14 @@ def bottom_first(starts, near, sizes):  # pragma: no cover - compiled
 def _gather(image, plate_map, m, xs, ys, sizes, amps, starts, near, radius, half_width, transparency, stride, buffers):
     # pragma: no cover - compiled
     """Copy sphere ``m``'s annulus |r − R_m| ≤ ``half_width`` (R_m = R/√q its apparent radius; every ``stride``-th
-    row) into ``buffers``, with its neighbours
-    composited over the rows each can reach, in the order of ``near`` (:func:`bottom_first`). A neighbour with a
-    larger image than this sphere's (a smaller size parameter q) lies nearer the camera and in front of it: their
-    transmittance T_a and light E, composited over nothing, go to ``cover`` and ``glow``. The others lie behind
-    it (all of them, in the plane): the plate's relative brightness from ``plate_map`` (1 where the map is 1 × 1)
-    seen through them, P, goes to ``seen`` and their light E_b to ``behind`` — the pixel is E + T_a [A α + (B P +
-    E_b)(1 − α)] with this sphere's opacity α. Returns the number of pixels and whether any neighbour lies in front
-    (if none, ``cover`` and ``glow`` are left unset: T_a = 1 and E = 0)."""
+    row) into ``buffers``, with its neighbours (centres, size parameters q and peaks ``amps``) composited over the
+    rows each can reach, in the order of ``near`` (:func:`bottom_first`). A neighbour with a larger image than this
+    sphere's (a smaller q) lies nearer the camera and in front of it: their transmittance T_a and light E, composited
+    over nothing, go to ``cover`` and ``glow``. The others lie behind it (all of them, in the plane): the plate's
+    relative brightness from ``plate_map`` (1 where the map is 1 × 1) seen through them, P, goes to ``seen`` and their
+    light E_b to ``behind`` — the pixel is E + T_a [A α + (B P + E_b)(1 − α)] with this sphere's opacity α. Returns
+    the number of pixels and whether any neighbour lies in front (if none, ``cover`` and ``glow`` are left unset:
+    T_a = 1 and E = 0)."""
     dx, dy, value, cover, glow, seen, behind, row_y, row_first = buffers
     textured = plate_map.shape[0] == image.shape[0] and plate_map.shape[1] == image.shape[1]
     height, width = image.shape

@@ -474,8 +474,9 @@ def estimate_illumination(frame: np.ndarray, locator: Locator) -> np.ndarray | N
     fitted to the signals of the spheres at least D/2 inside the frame by least squares, once more without those
     3 standard deviations off, and kept if it fits them significantly better than a constant
     (:data:`ILLUMINATION_SIGNIFICANCE`) and if the plate between the spheres follows it: the regression of the bare
-    plate's pixels (transmittance above :data:`PLATE_BARE`) on L must have a relative slope above
-    :data:`ILLUMINATION_PLATE_SLOPE` (real light gives 1; the spheres' brightness following their height, 0).
+    plate's pixels (transmittance above :data:`PLATE_BARE`, at least R inside the frame) on L must have a relative
+    slope above :data:`ILLUMINATION_PLATE_SLOPE` (real light gives 1; the spheres' brightness following their height,
+    0).
     Needs :data:`ILLUMINATION_MIN_SPHERES` spheres; the plate test needs :data:`ILLUMINATION_MIN_PLATE_PX` bare pixels.
     """
     table = locator.locate_array(frame)
@@ -519,7 +520,10 @@ def estimate_illumination(frame: np.ndarray, locator: Locator) -> np.ndarray | N
     # plane) leaves the plate flat.
     radius_px, width_px = 0.5 * locator.config.diameter_px, locator.config.edge_width_px
     bare = transmittance(frame.shape, table[:, 0], table[:, 1], opacity_tables(radius_px, width_px)[0], radius_px)
-    plate = bare > PLATE_BARE
+    # Not within R of the frame's edge, where the cap of a sphere beyond it may be missed or misplaced.
+    margin = math.ceil(radius_px)
+    plate = np.zeros(frame.shape, dtype=bool)
+    plate[margin:-margin, margin:-margin] = bare[margin:-margin, margin:-margin] > PLATE_BARE
     if plate.sum() >= ILLUMINATION_MIN_PLATE_PX:
         seen, expected = frame[plate].astype(np.float64), light[plate]
         slope = np.cov(expected, seen)[0, 1] / np.var(expected, ddof=1) / seen.mean()

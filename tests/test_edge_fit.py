@@ -179,6 +179,18 @@ def test_uneven_light_is_fitted_and_divided_out():
     )
 
 
+def test_uneven_light_is_found_on_a_textured_plate_too():
+    # On this frame a cap beyond the bottom edge, 7 px deep, is fitted a few pixels off; the plate test, which would
+    # take its light for plate, looks only at pixels at least R inside the frame.
+    scene = small_scene("particles.phi=0.72", "run.frames=1", "effects.illumination=true", "effects.background=true")
+    camera = Camera(scene)
+    _, inputs = frame_inputs(simulate(scene).truth, scene)
+    image = camera.digitize(camera.expected(inputs[0]), 0)
+    light = estimate_illumination(image, make_locator(config(method="fast", diameter_px=scene.diameter_px)))
+    truth = camera.light / camera.light.mean()
+    assert light is not None and np.max(np.abs(light / truth - 1.0)) < 0.05  # 3.1 %, in a corner
+
+
 def test_a_brightness_that_follows_the_heights_is_not_taken_for_light():
     """Out of the focal plane the spheres' brightness follows their height, which a cubic in x and y can fit beyond
     chance (it does on this frame); the plate between them stays flat, so no flat field is applied."""
@@ -207,7 +219,7 @@ def textured():
 
 
 def test_the_plate_map_is_the_rendered_texture(textured):
-    """From 48 frames: correlation 0.94 with the rendered plate a diameter from the frame's edge, RMS 0.029."""
+    """From 48 frames: correlation 0.94 with the rendered plate a diameter from the frame's edge, RMS 0.028."""
     scene, camera, _, frames, _ = textured
     locator = FastLocator(config(method="fast", diameter_px=scene.diameter_px))
     plate = estimate_plate(lambda: iter(frames), locator)
@@ -220,7 +232,7 @@ def test_the_plate_map_is_the_rendered_texture(textured):
 
 
 def test_fitting_against_the_plate_map_removes_the_texture_bias(textured):
-    """Median |error| / CRLB in x: 2.79 against an even plate, 1.09 against the map."""
+    """Median |error| / CRLB in x: 2.32 against an even plate, 1.04 against the map."""
     scene, _, _, frames, checked = textured
     config_ = config(method="fast", diameter_px=scene.diameter_px)
     plate = estimate_plate(lambda: iter(frames), FastLocator(config_))

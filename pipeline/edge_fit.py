@@ -60,9 +60,9 @@ for unexplained light (:func:`overlap_starts`)."""
 FINE_HALF_WIDTH_PX = 1.0
 FINE_AFTER_STEP_PX = 0.5
 """Half width of the annulus of the last step, for a centre whose step before moved it less than
-:data:`FINE_AFTER_STEP_PX`: it holds 79 % of the 2-px annulus's position information (the error grows by 12 %) in
-half its pixels. A centre still further off (a cap at the frame's edge, a start beside an overlapping neighbour)
-would see its edge leave so narrow an annulus, and keeps the full one."""
+:data:`FINE_AFTER_STEP_PX`: it holds 79 % of the 2-px annulus's position information (the error grew by 10–13 % on
+the validation movies) in half its pixels. A centre still further off (a cap at the frame's edge, a start beside an
+overlapping neighbour) would see its edge leave so narrow an annulus, and keeps the full one."""
 TRANSMITTANCE_REACH_PX = (4.0, 5.0)
 """A sphere's opacity is taken as 1 inside R − 4 px and 0 beyond R + 5 px (0.995 and 0.0013 for w = 1.5 px)."""
 CHORD_TOLERANCE_RADII = 0.5
@@ -83,8 +83,9 @@ HIDDEN_NOISE_FACTOR = 6.0
 HIDDEN_EP_FACTOR = 10.0
 """A sphere found hidden is kept if its annulus residual is at most :data:`HIDDEN_NOISE_FACTOR` times the frame's
 median and its ``ep`` at most :data:`HIDDEN_EP_FACTOR` times the median ``ep``: part of its edge is hidden, and in a
-cluster of overlapping projections out of the plane its neighbours' fits are still settling (at 4 and 3 times,
-1.3 % of such spheres were lost; a start in a gap between spheres is told by its dark middle, :func:`disc_mean`)."""
+cluster of overlapping projections out of the plane its neighbours' fits are still settling (at 4 and 3 times the
+out-of-plane movie's recall was 0.986, at these 0.990; a start in a gap between spheres is told by its dark middle,
+:func:`disc_mean`)."""
 NONE = -1.0e30
 """Marks a crossing not found (NaN tests do not survive fastmath)."""
 

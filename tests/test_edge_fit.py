@@ -188,7 +188,7 @@ def test_uneven_light_is_found_on_a_textured_plate_too():
     image = camera.digitize(camera.expected(inputs[0]), 0)
     light = estimate_illumination(image, make_locator(config(method="fast", diameter_px=scene.diameter_px)))
     truth = camera.light / camera.light.mean()
-    assert light is not None and np.max(np.abs(light / truth - 1.0)) < 0.05  # 3.1 %, in a corner
+    assert light is not None and np.max(np.abs(light / truth - 1.0)) < 0.05  # 3.1 %
 
 
 def test_a_brightness_that_follows_the_heights_is_not_taken_for_light():

@@ -86,6 +86,10 @@ median and its ``ep`` at most :data:`HIDDEN_EP_FACTOR` times the median ``ep``: 
 cluster of overlapping projections out of the plane its neighbours' fits are still settling (at 4 and 3 times the
 out-of-plane movie's recall was 0.986, at these 0.990; a start in a gap between spheres is told by its dark middle,
 :func:`disc_mean`)."""
+HIDDEN_BETTER_FIT = 0.8
+"""A hidden sphere beyond those bounds is kept if, with it, the spheres whose annulus it reaches leave at most this
+fraction of the squared residual they left without it: in a cluster its neighbours' fits improve with it (out of
+the plane the recall rose from 0.990 to 0.993, the precision fell from 0.99981 to 0.9995)."""
 NONE = -1.0e30
 """Marks a crossing not found (NaN tests do not survive fastmath)."""
 
@@ -1207,11 +1211,21 @@ def refine(
         # A hidden sphere must fit about as well as the frame's others (its ep is larger, part of its edge being
         # hidden); a start sent into a gap by light from elsewhere (a cap at the frame's edge, say) does not.
         # Its middle must be bright, too: a fit that settles in a gap between spheres can match their edges.
+        # Or, in a cluster, it must make the spheres around it fit better than they did without it.
+        reach2 = (2.0 * radius + FIT_HALF_WIDTH_PX + TRANSMITTANCE_REACH_PX[1]) ** 2
         for m in range(count, count + extra):
-            keep[m] = (
-                keep[m] and noise[m] <= HIDDEN_NOISE_FACTOR * typical_noise and ep[m] <= HIDDEN_EP_FACTOR * typical_ep
-            )
-            keep[m] = keep[m] and disc_mean(image, x[m], y[m], 0.5 * radius) > plates[m] + 0.75 * (peak[m] - plates[m])
+            bright = disc_mean(image, x[m], y[m], 0.5 * radius) > plates[m] + 0.75 * (peak[m] - plates[m])
+            if not (keep[m] and bright):
+                keep[m] = False
+                continue
+            if noise[m] <= HIDDEN_NOISE_FACTOR * typical_noise and ep[m] <= HIDDEN_EP_FACTOR * typical_ep:
+                continue
+            before = after = 0.0
+            for n in range(count):
+                if (x[n] - x[m]) ** 2 + (y[n] - y[m]) ** 2 < reach2 and np.isfinite(noise[n]):
+                    before += settled[6][n] ** 2
+                    after += noise[n] ** 2
+            keep[m] = after < HIDDEN_BETTER_FIT * before
         # The spheres refitted beside a start found wanting were fitted against a sphere that is not there.
         rejected = new & ~keep
         if rejected.any():

@@ -1065,14 +1065,19 @@ def disc_mean(image, cx, cy, reach):  # pragma: no cover - compiled
 
 
 @numba.njit(nogil=True, cache=True)
+def _reached_by(x, y, m, h, radius):  # pragma: no cover - compiled
+    """Whether sphere ``h`` reaches sphere ``m``'s annulus (with its neighbours' reach)."""
+    return (x[m] - x[h]) ** 2 + (y[m] - y[h]) ** 2 < (2.0 * radius + FIT_HALF_WIDTH_PX + TRANSMITTANCE_REACH_PX[1]) ** 2
+
+
+@numba.njit(nogil=True, cache=True)
 def _reached(x, y, chosen, radius):  # pragma: no cover - compiled
-    """The ``chosen`` spheres and those whose annulus (with its neighbours' reach) one of them reaches."""
+    """The ``chosen`` spheres and those whose annulus one of them reaches (:func:`_reached_by`)."""
     reached = chosen.copy()
-    reach2 = (2.0 * radius + FIT_HALF_WIDTH_PX + TRANSMITTANCE_REACH_PX[1]) ** 2
     picked = np.flatnonzero(chosen)
     for m in range(x.shape[0]):
         for h in picked:
-            if (x[m] - x[h]) ** 2 + (y[m] - y[h]) ** 2 < reach2:
+            if _reached_by(x, y, m, h, radius):
                 reached[m] = True
                 break
     return reached
@@ -1163,7 +1168,7 @@ def refine(
             noise,
         )
         keep = _converged(x, y, peak, plates, ep, start_x, start_y, radius)
-    # Only the fits kept serve as neighbours from here on.
+    # Only the fits kept serve as neighbours from here on (so all of them are kept, until the hidden spheres join).
     kept = np.flatnonzero(keep)
     x, y, start_x, start_y = x[kept], y[kept], start_x[kept], start_y[kept]
     peak, plates, sizes, ep, noise, keep = peak[kept], plates[kept], sizes[kept], ep[kept], noise[kept], keep[kept]
@@ -1175,15 +1180,15 @@ def refine(
     hidden_y = np.concatenate((hidden_y, uncovered_y))
     if hidden_x.shape[0]:
         extra = hidden_x.shape[0]
-        settled = (x.copy(), y.copy(), peak.copy(), plates.copy(), sizes.copy(), ep.copy(), noise.copy(), keep.copy())
+        settled = (x.copy(), y.copy(), peak.copy(), plates.copy(), sizes.copy(), ep.copy(), noise.copy())
         x = np.concatenate((x, hidden_x))
         y = np.concatenate((y, hidden_y))
         start_x = np.concatenate((start_x, hidden_x))
         start_y = np.concatenate((start_y, hidden_y))
         peak = np.concatenate((peak, np.full(extra, top)))
         plates = np.concatenate((plates, np.full(extra, plate)))
-        typical_noise = np.median(noise[np.flatnonzero(keep)])
-        typical_ep = np.median(ep[np.flatnonzero(keep)])
+        typical_noise = np.median(noise)
+        typical_ep = np.median(ep)
         sizes = np.concatenate((sizes, np.ones(extra)))
         ep = np.concatenate((ep, np.full(extra, np.inf)))
         noise = np.concatenate((noise, np.full(extra, np.inf)))
@@ -1212,17 +1217,15 @@ def refine(
         # hidden); a start sent into a gap by light from elsewhere (a cap at the frame's edge, say) does not.
         # Its middle must be bright, too: a fit that settles in a gap between spheres can match their edges.
         # Or, in a cluster, it must make the spheres around it fit better than they did without it.
-        reach2 = (2.0 * radius + FIT_HALF_WIDTH_PX + TRANSMITTANCE_REACH_PX[1]) ** 2
         for m in range(count, count + extra):
-            bright = disc_mean(image, x[m], y[m], 0.5 * radius) > plates[m] + 0.75 * (peak[m] - plates[m])
-            if not (keep[m] and bright):
+            if not (keep[m] and disc_mean(image, x[m], y[m], 0.5 * radius) > plates[m] + 0.75 * (peak[m] - plates[m])):
                 keep[m] = False
                 continue
             if noise[m] <= HIDDEN_NOISE_FACTOR * typical_noise and ep[m] <= HIDDEN_EP_FACTOR * typical_ep:
                 continue
             before = after = 0.0
             for n in range(count):
-                if (x[n] - x[m]) ** 2 + (y[n] - y[m]) ** 2 < reach2 and np.isfinite(noise[n]):
+                if _reached_by(x, y, n, m, radius) and np.isfinite(noise[n]):
                     before += settled[6][n] ** 2
                     after += noise[n] ** 2
             keep[m] = after < HIDDEN_BETTER_FIT * before
@@ -1233,7 +1236,7 @@ def refine(
             for m in range(count):
                 if spoiled[m]:
                     x[m], y[m], peak[m], plates[m] = settled[0][m], settled[1][m], settled[2][m], settled[3][m]
-                    sizes[m], ep[m], noise[m], keep[m] = settled[4][m], settled[5][m], settled[6][m], settled[7][m]
+                    sizes[m], ep[m], noise[m], keep[m] = settled[4][m], settled[5][m], settled[6][m], True
     drop_duplicates(x, y, ep, keep, radius)
     kept = np.flatnonzero(keep)
     size, ecc = moments(image, x[kept], y[kept], plates[kept], radius)

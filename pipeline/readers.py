@@ -230,10 +230,13 @@ class _TiffReader(MovieReader):
             self._tiff.close()
             raise InputError(path, f"is not a readable TIFF ({error})") from None
         colour = len(shape) == 3
-        if len(shape) not in (2, 3) or dtype not in (np.uint8, np.uint16, np.float32):
+        # RGB(A) pages hold their samples last (YXS) or, stored in separate planes, first (SYX).
+        self._planar = colour and first.axes.startswith("S")
+        samples = (shape[0] if self._planar else shape[-1]) if colour else 3
+        if len(shape) not in (2, 3) or samples not in (3, 4) or dtype not in (np.uint8, np.uint16, np.float32):
             self._tiff.close()
             raise InputError(path, f"holds {dtype} pages of shape {shape}; frames must be 8- or 16-bit grey or RGB")
-        super().__init__(path, count, shape[:2], dtype, colour)
+        super().__init__(path, count, shape[1:] if self._planar else shape[:2], dtype, colour)
         self._resources.append(self._tiff)
 
     def _frames(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
@@ -242,7 +245,9 @@ class _TiffReader(MovieReader):
                 frame = self._tiff.pages[index].asarray()
             except Exception as error:  # tifffile raises many types for damaged pages
                 raise MovieBroken(self.path, index, f"the page cannot be read ({type(error).__name__})") from None
-            yield index, _grey(frame, "rgb") if frame.ndim == 3 else frame
+            if frame.ndim == 3:
+                frame = _grey(np.ascontiguousarray(np.moveaxis(frame, 0, -1)) if self._planar else frame, "rgb")
+            yield index, frame
 
 
 class _Hdf5Reader(MovieReader):

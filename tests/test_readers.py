@@ -65,6 +65,18 @@ def test_colour_is_converted_to_grey_with_a_note(tmp_path):
     assert frame.min() == frame.max() == round(0.299 * 200)  # BT.601 luma of red
 
 
+def test_colour_stored_in_separate_planes_is_converted_to_grey(tmp_path):
+    """An RGB TIFF may hold its samples as three planes (3, height, width) per page, not as the last axis."""
+    path = tmp_path / "planar.tif"
+    planes = np.zeros((3, 16, 24), dtype=np.uint8)
+    planes[1] = 100  # pure green
+    tifffile.imwrite(path, planes, photometric="rgb", planarconfig="separate")
+    with open_movie(path) as movie:
+        assert movie.colour and movie.shape == (16, 24)
+        _, frame = next(iter(movie))
+    assert frame.shape == (16, 24) and frame.min() == frame.max() == round(0.587 * 100)
+
+
 def test_frame_range_and_region(tmp_path):
     path = tmp_path / "movie.h5"
     images = frames(count=10)

@@ -25,10 +25,11 @@ from pipeline.detect import (
     FastLocator,
     FlatFielded,
     bright_share,
-    estimate_diameter,
     estimate_illumination,
     estimate_plate,
+    estimated_diameter,
     make_locator,
+    method_for_look,
     unexplained_ratio,
 )
 from pipeline.errors import InputError
@@ -118,11 +119,12 @@ def _add_detect_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--method",
-        choices=("fast", "accurate", "centroid", "radial-symmetry"),
-        help="fast: the ideal particle fitted on each sphere's edge (hundreds of frames/s); accurate: the whole "
-        "frame's model jointly; centroid, radial-symmetry: model-free centres of radially symmetric images (for "
-        "looks other than a bright disk, e.g. a specular sphere's highlight ring; they need --diameter-px) "
-        "(default: the configuration's, fast)",
+        choices=("fast", "accurate", "profile", "centroid", "radial-symmetry"),
+        help="fast: the ideal particle fitted on each sphere's edge (hundreds of frames/s), or, where the first "
+        "frame's spheres are not bright disks, the profile method; accurate: the whole frame's model jointly; "
+        "profile: each sphere fitted inside its outline with the radial profile measured on the first frame (e.g. "
+        "a specular sphere's highlight ring); centroid, radial-symmetry: model-free centres of radially symmetric "
+        "images (default: the configuration's, fast)",
     )
     parser.add_argument(
         "--workers",
@@ -171,24 +173,33 @@ def _run_detect(args: argparse.Namespace) -> int:
         if movie.colour and not args.quiet:
             print(f"note: {args.movie} is in colour; frames are converted to grey", file=sys.stderr)
         estimated = config.diameter_px == 0
-        if estimated and config.method in ("centroid", "radial-symmetry"):
-            raise InputError(
-                "--diameter-px",
-                f"is needed with --method {config.method} (D would be estimated by fitting the bright-disk look, "
-                "which this method does not assume)",
-            )
         first = _FirstFrame(args.movie, movie.selection)
         if estimated:
-            config = dataclasses.replace(config, diameter_px=_estimated_diameter(first, config))
+            diameter, how = _estimated_diameter(first, config)
+            config = dataclasses.replace(config, diameter_px=diameter)
             if not args.quiet:
                 print(
-                    f"note: D = {config.diameter_px:.2f} px, estimated from frame {start} "
+                    f"note: D = {config.diameter_px:.2f} px, estimated from frame {start} by {how} "
                     "(give --diameter-px to set it)",
                     file=sys.stderr,
                 )
-        locator = make_locator(config)
+        method, share = method_for_look(first.frame(), config)
+        if method != config.method:
+            config = dataclasses.replace(config, method=method)
+            if not args.quiet:
+                print(
+                    f"note: the spheres of frame {start} are not bright disks ({share:.0%} of the disks the fast "
+                    f"method finds is bright, over 90 % for such disks); they are fitted with their own radial "
+                    f"profile, measured on that frame (--method {method})",
+                    file=sys.stderr,
+                )
+        try:
+            locator = make_locator(config, first.frame())
+        except ValueError as error:
+            raise InputError(args.movie, f"frame {start}: {error}") from None
         light = None
-        if config.flat_field and first.frame() is not None:
+        # The profile method fits each sphere's gain: the light falling on it.
+        if config.flat_field and config.method != "profile" and first.frame() is not None:
             light = estimate_illumination(first.frame(), locator)
         if light is not None:
             locator = FlatFielded(locator, light)
@@ -318,7 +329,7 @@ def _note_look(frame: np.ndarray, locator: Any, config: DetectConfig, start: int
     if not (share < DISK_LOOK_MIN_BRIGHT or unexplained > DISK_MODEL_MAX_UNEXPLAINED):
         return
     seen = f"{share:.0%} of the disks found is bright (over 90 % for such disks)"
-    hints = "for a specular highlight or a gaussian spot try --method radial-symmetry with --diameter-px"
+    hints = "for a specular highlight or a gaussian spot try --method profile"
     if not config.fit_size:
         if math.isinf(unexplained):
             seen += " and the model fits no sphere"
@@ -368,14 +379,15 @@ def _estimated_plate(path: str, selection: Selection, frames: int, locator: Any)
     return estimate_plate(sampled, inner), used[0]
 
 
-def _estimated_diameter(first: _FirstFrame, config: DetectConfig) -> float:
-    """D in px fitted to the first selected frame and region of a movie (:func:`pipeline.detect.estimate_diameter`)."""
+def _estimated_diameter(first: _FirstFrame, config: DetectConfig) -> tuple[float, str]:
+    """D in px estimated on the first selected frame and region of a movie, and how
+    (:func:`pipeline.detect.estimated_diameter`)."""
     start = first.selection.start
     frame = first.frame()
     if frame is None:
         raise InputError(first.path, f"frame {start}: cannot estimate D (no frame); give --diameter-px")
     try:
-        return estimate_diameter(frame, config)
+        return estimated_diameter(frame, config)
     except ValueError as error:
         raise InputError(first.path, f"frame {start}: cannot estimate D ({error}); give --diameter-px") from None
 

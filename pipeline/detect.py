@@ -1,15 +1,21 @@
 """Detection and sub-pixel localization of spheres in one frame.
 
-``method`` in :class:`DetectConfig` picks one of four methods, :func:`make_locator` builds it. Two fit the ideal
+``method`` in :class:`DetectConfig` picks one of five methods, :func:`make_locator` builds it. Two fit the ideal
 particle (after the convolution-based least-squares method of the authors' lab, M. D. Shattuck, Levich Institute):
 
 * ``fast`` (the default, :mod:`pipeline.edge_fit`): every sphere fitted on its own edge annulus, neighbours held
-  fixed, two Gauss–Newton steps — hundreds of frames per second.
+  fixed, two Gauss–Newton steps — hundreds of frames per second. Where the first frame's spheres are not bright
+  disks, the fast default becomes the profile method (:func:`method_for_look`).
 * ``accurate`` (:class:`JointFitLocator`, below): every sphere refined against the model of the whole frame until no
   centre moves by ``tolerance_px``; it also serves the estimate of D.
 
-Two assume only that a sphere's image is radially symmetric (:mod:`pipeline.symmetry`), for looks the ideal particle
-does not describe, such as a specular steel sphere's highlight ring:
+One fits the spheres' own image, for looks the ideal particle does not describe, such as a specular steel sphere's
+highlight ring:
+
+* ``profile`` (:mod:`pipeline.profile_fit`): every sphere fitted inside its outline with the mean radial profile
+  measured on the movie's first frame.
+
+Two assume only that a sphere's image is radially symmetric (:mod:`pipeline.symmetry`):
 
 * ``centroid``: the iterative intensity centroid (Crocker & Grier 1996);
 * ``radial-symmetry``: the radial-symmetry centre (Parthasarathy 2012).
@@ -51,6 +57,7 @@ from scipy.stats import f as f_distribution
 from pipeline.config import bounded
 from pipeline.edge_fit import EdgeFitLocator, opacity_tables, transmittance
 from pipeline.particle_model import TAIL, Look, build_templates, composite, lerp, phase_of, row_spans
+from pipeline.profile_fit import ProfileFitLocator, estimate_outline_diameter, measure_profile
 from pipeline.symmetry import SymmetryLocator
 
 COLUMNS = ("x", "y", "mass", "size", "ecc", "signal", "ep")
@@ -60,18 +67,19 @@ COLUMNS = ("x", "y", "mass", "size", "ecc", "signal", "ep")
 class DetectConfig:
     """Detection parameters (defaults in ``configs/detect.toml``).
 
-    ``method`` is ``fast``, ``accurate``, ``centroid`` or ``radial-symmetry`` (module docstring; the last two use
-    only D, ``separation_diameters`` and ``threshold``). ``diameter_px`` and ``edge_width_px`` describe the
-    ideal particle fitted, [1 − tanh((r − D/2)/w)]/2 (``diameter_px`` 0: estimate D from the movie,
-    :func:`estimate_diameter`). The fast method takes ``fast_steps`` Gauss–Newton steps, fitting each sphere's
-    apparent size too with ``fit_size`` (out-of-plane movies); the accurate one steps
-    until no centre moves by more than ``tolerance_px``, or for at most ``iterations`` steps (the dense layer at
-    φ = 0.80 needs about 20). With ``flat_field``, frames are divided by the illumination estimated from the first
-    one (:func:`estimate_illumination`); with ``plate_map``, the fast method fits against the plate's static texture
-    estimated from the movie (:func:`estimate_plate`).
+    ``method`` is ``fast``, ``accurate``, ``profile``, ``centroid`` or ``radial-symmetry`` (module docstring; the
+    last three use only D, ``separation_diameters`` and ``threshold``, the profile method ``edge_width_px`` too, to
+    keep its fit 2w inside the outline). ``diameter_px`` and ``edge_width_px`` describe the ideal particle fitted,
+    [1 − tanh((r − D/2)/w)]/2 (``diameter_px`` 0: estimate D from the movie, :func:`estimated_diameter`). The fast
+    method takes ``fast_steps`` Gauss–Newton steps, fitting each sphere's apparent size too with ``fit_size``
+    (out-of-plane movies); the accurate one steps until no centre moves by more than ``tolerance_px``, or for at most
+    ``iterations`` steps (the dense layer at φ = 0.80 needs about 20). With ``flat_field``, frames are divided by the
+    illumination estimated from the first one (:func:`estimate_illumination`; not for the profile method, which fits
+    each sphere's gain); with ``plate_map``, the fast method fits against the plate's static texture estimated from
+    the movie (:func:`estimate_plate`).
     """
 
-    method: Literal["fast", "accurate", "centroid", "radial-symmetry"]
+    method: Literal["fast", "accurate", "profile", "centroid", "radial-symmetry"]
     diameter_px: float = bounded(ge=0)
     edge_width_px: float = bounded(gt=0)
     look: Literal["disk"]
@@ -371,6 +379,30 @@ def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: flo
     return float(best.x)
 
 
+OUTLINE_DISAGREEMENT = 0.1
+"""An outline D (:func:`pipeline.profile_fit.estimate_outline_diameter`) further than this fraction from the
+bright-disk fit's shows that the fit took a feature inside the spheres (a highlight) for them."""
+
+
+def estimated_diameter(frame: np.ndarray, config: DetectConfig) -> tuple[float, str]:
+    """D in px for a movie whose D is not known, and how it was found: the bright-disk fit
+    (:func:`estimate_diameter`), unless the outline of the spheres' mean image
+    (:func:`pipeline.profile_fit.estimate_outline_diameter`) differs from it by more than
+    :data:`OUTLINE_DISAGREEMENT` — the specular look, whose highlight the disk fit takes for a 5.7-px disk. On the
+    paper window (D = 40.65 px, φ = 0.5–0.8) the outline gives 40.67–40.70 px on the disk and specular looks.
+
+    Raises
+    ------
+    ValueError
+        If the frame shows no sphere.
+    """
+    disk = estimate_diameter(frame, config)
+    outline = estimate_outline_diameter(frame, config.separation_diameters, config.threshold)
+    if outline is not None and abs(disk - outline) > OUTLINE_DISAGREEMENT * outline:
+        return outline, f"the outline of the spheres' mean image; the bright-disk fit gave {disk:.2f} px"
+    return disk, "the bright-disk fit"
+
+
 def _quick_misfit(image: np.ndarray, config: DetectConfig, diameter_px: float) -> float:
     """:meth:`JointFitLocator.misfit` of a float32 frame for spheres of ``diameter_px``, with coarser templates
     (supersample 2) and at most 10 steps."""
@@ -421,6 +453,32 @@ class FastLocator:
         return pd.DataFrame(self.locate_array(frame), columns=list(COLUMNS))
 
 
+class ProfileMethodLocator:
+    """The profile method (:class:`pipeline.profile_fit.ProfileFitLocator`) behind the interface of
+    :class:`JointFitLocator`, with the spheres' profile measured on ``frame`` (the movie's first)."""
+
+    def __init__(self, config: DetectConfig, frame: np.ndarray) -> None:
+        if not config.diameter_px > 4:
+            raise ValueError(f"a locator needs D in px, not {config.diameter_px} (see estimate_diameter)")
+        self.config = config
+        profile = measure_profile(
+            frame, config.diameter_px, config.separation_diameters, config.threshold, config.edge_width_px
+        )
+        if profile is None:
+            raise ValueError("no spheres to measure their profile on")
+        self.profile = ProfileFitLocator(
+            config.diameter_px, config.separation_diameters, config.threshold, config.edge_width_px, profile
+        )
+
+    def locate_array(self, frame: np.ndarray) -> np.ndarray:
+        """Every sphere of one frame as rows in the order of :data:`COLUMNS`; all finite."""
+        return self.profile.locate_array(frame)
+
+    def locate(self, frame: np.ndarray) -> pd.DataFrame:
+        """Every sphere of one frame; a table with the columns of :data:`COLUMNS`."""
+        return pd.DataFrame(self.locate_array(frame), columns=list(COLUMNS))
+
+
 class SymmetryMethodLocator:
     """The model-free methods (:class:`pipeline.symmetry.SymmetryLocator`) behind the interface of
     :class:`JointFitLocator`."""
@@ -442,16 +500,32 @@ class SymmetryMethodLocator:
         return pd.DataFrame(self.locate_array(frame), columns=list(COLUMNS))
 
 
-Locator = FastLocator | JointFitLocator | SymmetryMethodLocator
+Locator = FastLocator | JointFitLocator | ProfileMethodLocator | SymmetryMethodLocator
 
 
-def make_locator(config: DetectConfig) -> Locator:
-    """The locator of ``config.method``."""
+def make_locator(config: DetectConfig, first_frame: np.ndarray | None = None) -> Locator:
+    """The locator of ``config.method``; the profile method measures the spheres' profile on ``first_frame``
+    (ValueError without one, or when it holds no sphere)."""
     if config.method == "fast":
         return FastLocator(config)
     if config.method == "accurate":
         return JointFitLocator(config)
+    if config.method == "profile":
+        if first_frame is None:
+            raise ValueError("the profile method measures the spheres' profile on a first frame; none was given")
+        return ProfileMethodLocator(config, first_frame)
     return SymmetryMethodLocator(config)
+
+
+def method_for_look(frame: np.ndarray | None, config: DetectConfig) -> tuple[str, float]:
+    """The method that fits ``frame``'s spheres, and the share of bright pixels that chose it: the fast default
+    becomes the profile method when under :data:`DISK_LOOK_MIN_BRIGHT` of the pixels within D/2 of the centres it
+    finds are bright (:func:`bright_share`; bright disks 0.93–0.96, a specular sphere's highlight ring 0.15). Other
+    methods, and a frame without spheres (NaN), keep theirs."""
+    if config.method != "fast" or frame is None:
+        return config.method, float("nan")
+    share = bright_share(frame, FastLocator(config).locate_array(frame), config.diameter_px)
+    return ("profile" if share < DISK_LOOK_MIN_BRIGHT else "fast"), share
 
 
 ILLUMINATION_DEGREE = 3

@@ -816,6 +816,20 @@ def transmittance(shape, xs, ys, transparency, radius):  # pragma: no cover - co
     return out
 
 
+def percentiles(image: np.ndarray, q: tuple[float, ...]) -> list[float]:
+    """``np.percentile(image, q)`` (linear interpolation) from one sort, which numpy's vectorized sort does several
+    times faster than the selection behind ``np.percentile`` on a shrunk frame."""
+    ordered = np.sort(image, axis=None)
+    last = ordered.size - 1
+    out = []
+    for fraction in q:
+        position = 0.01 * fraction * last
+        below = math.floor(position)
+        above = min(below + 1, last)
+        out.append(float(ordered[below]) + (position - below) * (float(ordered[above]) - float(ordered[below])))
+    return out
+
+
 def levels(image: np.ndarray) -> tuple[float, float]:
     """Plate and sphere levels of a frame: its 5th and 99.5th percentiles (a histogram for integer pixels)."""
     if image.dtype.kind == "u":
@@ -823,8 +837,8 @@ def levels(image: np.ndarray) -> tuple[float, float]:
         cumulative = np.cumsum(counts)
         low, high = np.searchsorted(cumulative, [0.05 * image.size, 0.995 * image.size], side="left")
         return float(low), float(high)
-    low, high = np.percentile(image, [5.0, 99.5])
-    return float(low), float(high)
+    low, high = percentiles(image, (5.0, 99.5))
+    return low, high
 
 
 @numba.njit(nogil=True, cache=True)

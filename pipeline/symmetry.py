@@ -39,6 +39,7 @@ from pipeline.edge_fit import (
     moments,
     neighbours,
     peaks,
+    percentiles,
     separation_kernel,
     shrink,
     shrink_factor,
@@ -351,7 +352,7 @@ def window_mass(image, xs, ys, plate, radius, starts, near):  # pragma: no cover
 
 
 @numba.njit(nogil=True, cache=True)
-def _table(image, x, y, start_x, start_y, mass, ep, plate, radius):  # pragma: no cover - compiled
+def centre_rows(image, x, y, start_x, start_y, mass, ep, plate, radius):  # pragma: no cover - compiled
     """Rows (x, y, mass, size, ecc, signal, ep) of the centres that are finite and within R/2 of their start; of two
     closer than R (two candidates on one sphere), the one with the larger ``ep`` is dropped."""
     count = x.shape[0]
@@ -416,7 +417,7 @@ class SymmetryLocator:
         smooth = cv2.GaussianBlur(small, (0, 0), self.sigma, borderType=cv2.BORDER_REFLECT)
         # A high percentile rather than the maximum: a cap at the frame's edge, mirrored by the smoothing, or a glint
         # would set the maximum far above the spheres' peaks; 0.1 % of the frame is within the peak of one sphere.
-        middle, top = (float(value) for value in np.percentile(smooth, [50.0, TOP_PERCENTILE]))
+        middle, top = percentiles(smooth, (50.0, TOP_PERCENTILE))
         if not top > middle:
             return None
         dilated = cv2.dilate(smooth, self.kernel)
@@ -444,7 +445,7 @@ class SymmetryLocator:
             else:
                 ep = radial_symmetry(frame, x, y, self.radius, others_x, others_y, starts, near, final)
         mass = window_mass(frame, x, y, plate, self.radius, starts, near)
-        return _table(frame, x, y, start_x, start_y, mass, ep, plate, self.radius)
+        return centre_rows(frame, x, y, start_x, start_y, mass, ep, plate, self.radius)
 
 
-__all__ = ["SymmetryLocator", "iterative_centroid", "profile_noise", "radial_symmetry", "window_mass"]
+__all__ = ["SymmetryLocator", "centre_rows", "iterative_centroid", "profile_noise", "radial_symmetry", "window_mass"]

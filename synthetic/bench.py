@@ -49,7 +49,7 @@ import pandas as pd
 
 from pipeline.cli import Command
 from pipeline.config import build, read_toml
-from pipeline.detect import DetectConfig, make_locator
+from pipeline.detect import DetectConfig, make_locator, method_for_look
 from pipeline.errors import InputError
 from pipeline.link import Tracker
 from pipeline.metrics import MetricsConfig, Window, measure, voronoi_cells
@@ -545,7 +545,8 @@ def bench_detect(repeats: int, frames: int) -> str:
     Every method decodes the movie with grainpipe's reader; grainpipe's methods run as ``grainpipe detect`` does,
     on one thread per core (and on one thread, for the ratio per core), trackpy on one. The accurate, centroid and
     radial-symmetry methods are timed on an eighth of the frames (at least 2): they are tens of times slower. The
-    paper window is measured with the default (disk) look and with the specular look.
+    paper window is measured with the default (disk) look and with the specular look, for which the fast default
+    becomes the profile method (:func:`pipeline.detect.method_for_look`).
     """
     try:
         import trackpy
@@ -566,15 +567,26 @@ def bench_detect(repeats: int, frames: int) -> str:
             diameter = scene.diameter_px
             width, height = scene.camera.sensor_px
 
-            def locator(method: str, diameter: float = diameter) -> Any:
-                config = {**defaults, "diameter_px": diameter, "method": method}
-                return make_locator(build(DetectConfig, config, source="detect.toml")).locate_array
+            with open_movie(path, Selection(stop=1)) as movie:
+                first = next(iter(movie))[1]
 
+            def locator(method: str, diameter: float = diameter, first: np.ndarray = first) -> Any:
+                config = {**defaults, "diameter_px": diameter, "method": method}
+                return make_locator(build(DetectConfig, config, source="detect.toml"), first).locate_array
+
+            # The fast default's method for this look, as grainpipe detect picks it on the first frame.
+            chosen, _ = method_for_look(
+                first, build(DetectConfig, {**defaults, "diameter_px": diameter}, "detect.toml")
+            )
             size = int(np.ceil(diameter)) | 1
             few = max(2, frames // 8)
             methods = {
-                f"grainpipe fast (default), {cores} threads": (locator("fast"), cores, frames),
-                "grainpipe fast, 1 thread": (locator("fast"), 1, frames),
+                f"grainpipe default ({chosen}), {cores} threads": (locator(chosen), cores, frames),
+                f"grainpipe {chosen}, 1 thread": (locator(chosen), 1, frames),
+            }
+            if chosen != "fast":
+                methods[f"grainpipe fast (disk fit), {cores} threads"] = (locator("fast"), cores, frames)
+            methods |= {
                 f"grainpipe accurate, {cores} threads": (locator("accurate"), cores, few),
                 f"grainpipe centroid, {cores} threads": (locator("centroid"), cores, few),
                 f"grainpipe radial-symmetry, {cores} threads": (locator("radial-symmetry"), cores, few),
@@ -613,8 +625,10 @@ def bench_detect(repeats: int, frames: int) -> str:
                 result = figures(match(found[name], shown, diameter, (height, width)), diameter, (height, width))
                 lines.append(
                     f"| {name} | {rate:.1f} | {rate / decode:.3f} | {rate / trackpy_rate:.1f} | "
-                    f"{result['recall']:.5f} | {result['precision']:.5f} | {result['median_error_over_crlb_x']:.2f}, "
-                    f"{result['median_error_over_crlb_y']:.2f} |"
+                    f"{result['recall']:.5f} | {result['precision']:.5f} | "
+                    # A method that matched no sphere has no error to show.
+                    f"{result.get('median_error_over_crlb_x', np.nan):.2f}, "
+                    f"{result.get('median_error_over_crlb_y', np.nan):.2f} |"
                 )
             lines.append("")
     return "\n".join(lines)

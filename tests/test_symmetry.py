@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -94,14 +96,12 @@ def test_detect_runs_a_model_free_method(movie, tmp_path):
     assert detections.groupby("frame").size().between(100, 250).all()
 
 
-def test_a_model_free_method_without_d_exits_2_and_writes_nothing(movie, tmp_path, capsys):
-    """D is estimated by fitting the disk look, so the methods for other looks ask for it instead of guessing."""
+def test_a_model_free_method_estimates_d_when_not_given(movie, tmp_path):
     _, avi = movie
     out = tmp_path / "run.h5"
-    assert main(["detect", str(avi), "-o", str(out), "--method", "centroid", "--quiet"]) == 2
-    message = capsys.readouterr().err.strip().splitlines()
-    assert len(message) == 1 and "--diameter-px" in message[0] and "centroid" in message[0]
-    assert not out.exists()
+    assert main(["detect", str(avi), "-o", str(out), "--method", "centroid", "--frames", "0:1", "--quiet"]) == 0
+    attrs = open_run(out).attrs
+    assert attrs["diameter_estimated"] and abs(attrs["diameter_px"] - 40.65) < 0.2, attrs["diameter_px"]
 
 
 def test_the_bright_share_tells_the_disk_look_from_the_specular_one(rendered, specular_frames):  # noqa: F811
@@ -124,12 +124,16 @@ def test_the_unexplained_light_tells_the_disk_look_from_the_specular_one_with_d_
     assert disk < 2.0 < DISK_MODEL_MAX_UNEXPLAINED < specular, (disk, guess, specular)
 
 
-def test_detect_notes_a_specular_movie_with_d_estimated(movie, tmp_path, capsys):
-    truth, _ = movie
+def test_detect_notes_a_specular_movie_fitted_with_the_disk_model(movie, tmp_path, capsys):
+    """Asked for the accurate (disk) fit of specular spheres, ``grainpipe detect`` does it and names the method for
+    their look."""
+    shared, _ = movie
+    truth = tmp_path / "truth.h5"
+    shutil.copyfile(shared, truth)
     specular = tmp_path / "specular.avi"
-    assert (
-        main(["render", str(truth), "-o", str(specular), "--set", "camera.look=specular", "--no-crlb", "--quiet"]) == 0
-    )
-    assert main(["detect", str(specular), "-o", str(tmp_path / "run.h5"), "--frames", "0:1"]) == 0
+    arguments = ["render", str(truth), "-o", str(specular), "--set", "camera.look=specular", "--no-crlb", "--quiet"]
+    assert main(arguments) == 0
+    arguments = ["--frames", "0:1", "--method", "accurate", "--diameter-px", "40.65"]
+    assert main(["detect", str(specular), "-o", str(tmp_path / "run.h5"), *arguments]) == 0
     notes = [line for line in capsys.readouterr().err.splitlines() if "may not be the bright disks" in line]
-    assert len(notes) == 1 and "--method radial-symmetry" in notes[0] and "unexplained" in notes[0]
+    assert len(notes) == 1 and "--method profile" in notes[0] and "bright" in notes[0]

@@ -1,0 +1,442 @@
+"""The profile method: each sphere fitted with the radial profile of the movie's own spheres.
+
+For looks the ideal particle does not describe whose image is radially symmetric and carries its information inside
+the outline — a steel sphere under a ring light: a highlight ring, a diffuse body, a dark rim. Inside R − m no
+neighbour in the plane reaches (one in contact covers only r ≥ R, and its edge's tail little beyond R − m), so each
+sphere is fitted alone, on its disk of radius R − m, with m = :data:`FIT_MARGIN_EDGE_WIDTHS` · w:
+
+1. **Profile** (:func:`measure_profile`, once per movie): on its first frame, the radial-symmetry centres
+   (:mod:`pipeline.symmetry`, R. Parthasarathy, Nat. Methods 9, 724 (2012)) of its spheres; the mean brightness of
+   the pixels of each sphere's Voronoi cell in bins of :data:`PROFILE_BIN_PX` of their distance from its centre,
+   lightly smoothed (Savitzky–Golay) — the pixel-averaged image of the mean sphere, as the camera samples it. The
+   centres are then fitted with it and the profile measured again about them (:data:`PROFILE_ROUNDS` in all).
+2. **Candidates** as for radial symmetry (:meth:`pipeline.symmetry.SymmetryLocator.candidates`): maxima of the shrunk
+   frame smoothed with σ = D/4.
+3. **Fit.** Gauss–Newton steps on the centre c, gain b and offset a of μ(p) = a + b T(|p − c|), T the profile
+   (tabulated in r²), over the pixels within R − m of the centre; steps but the last use every
+   :data:`COARSE_STRIDE`-th row; centre steps are clipped to 1 px. b absorbs the light falling on the sphere, a the
+   plate's glow through it.
+4. **Uncertainty.** ``ep`` from the sandwich covariance (JᵀJ)⁻¹ (Σ e² J Jᵀ) (JᵀJ)⁻¹ (H. White, Econometrica 48,
+   817 (1980)), e the residuals, x and y averaged: the shot noise of the bright highlight, where the information
+   lies, exceeds the mean residual variance that σ̂² (JᵀJ)⁻¹ would assume (that ``ep`` was 1.3 times too small).
+
+Units: pixels, origin at the centre of pixel (0, 0), x to the right, y down; levels in the frame's digital numbers.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from scipy.ndimage import gaussian_filter1d
+from scipy.signal import savgol_filter
+
+from pipeline.edge_fit import neighbours
+from pipeline.symmetry import SymmetryLocator, centre_rows
+
+PROFILE_BIN_PX = 0.1
+"""Width of the profile's bins in r (px)."""
+PROFILE_SMOOTHING_PX = 0.5
+"""Window of the Savitzky–Golay smoothing of the binned profile (quadratic), px: well under the 1.5-px features
+of a highlight, enough to average the bins' noise (a few hundred pixels each)."""
+PROFILE_REACH_PX = 3.0
+"""The profile is measured out to R + this (beyond the fitted disk, for a centre a step away)."""
+PROFILE_ROUNDS = 2
+TABLE_STEP_PX2 = 0.25
+FIT_MARGIN_EDGE_WIDTHS = 2.0
+"""m / w: a touching neighbour's tanh edge has fallen to 2 % of its contrast at R − 2w."""
+FIT_STEPS = 3
+COARSE_STRIDE = 3
+MIN_PIXELS = 12
+
+
+@dataclass(frozen=True)
+class RadialProfile:
+    """A sphere's mean image T(r) in the frame's levels, on distances ``r_px`` from its centre (px)."""
+
+    r_px: np.ndarray
+    brightness: np.ndarray
+
+    def tables(self) -> tuple[np.ndarray, np.ndarray]:
+        """T and T′(r)/r on r² from 0 in steps of :data:`TABLE_STEP_PX2` over the profile's range."""
+        r2 = np.arange(0.0, self.r_px[-1] ** 2, TABLE_STEP_PX2)
+        r = np.sqrt(r2)
+        brightness = np.interp(r, self.r_px, self.brightness)
+        derivative = np.interp(r, self.r_px, np.gradient(self.brightness, self.r_px))
+        # T′(0) = 0 by symmetry; T′/r there is the curvature T″(0).
+        curvature = np.gradient(np.gradient(self.brightness, self.r_px), self.r_px)[0]
+        slope = np.where(r > 1e-9, derivative / np.maximum(r, 1e-9), curvature)
+        return brightness, slope
+
+
+@numba.njit(nogil=True, cache=True)
+def radial_sums(image, xs, ys, measured, reach, guard, starts, near, bin_px, bins):  # pragma: no cover - compiled
+    """Per bin of distance from the centres (``bin_px`` wide, ``bins`` of them, out to ``reach``): the sum of the
+    pixels, of their distances and their count, over the pixels of each sphere ``measured`` that lie ``guard`` px
+    nearer to it than to any other centre (CSR lists ``starts``, ``near``; 0: its Voronoi cell)."""
+    height, width = image.shape
+    total = np.zeros(bins)
+    distance = np.zeros(bins)
+    count = np.zeros(bins)
+    for m in range(xs.shape[0]):
+        if not measured[m]:
+            continue
+        cx = xs[m]
+        cy = ys[m]
+        for y in range(max(0, math.ceil(cy - reach)), min(height - 1, math.floor(cy + reach)) + 1):
+            for x in range(max(0, math.ceil(cx - reach)), min(width - 1, math.floor(cx + reach)) + 1):
+                r2 = (x - cx) ** 2 + (y - cy) ** 2
+                if r2 >= reach * reach:
+                    continue
+                r = math.sqrt(r2)
+                bound = (r + guard) ** 2
+                own = True
+                for i in range(starts[m], starts[m + 1]):
+                    n = near[i]
+                    if (x - xs[n]) ** 2 + (y - ys[n]) ** 2 < bound:
+                        own = False
+                        break
+                if not own:
+                    continue
+                k = min(int(r / bin_px), bins - 1)
+                total[k] += image[y, x]
+                distance[k] += r
+                count[k] += 1.0
+    return total, distance, count
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True)
+def fit_profiles(image, xs, ys, table, slope, region, steps, plate):  # pragma: no cover - compiled
+    """Fit every sphere's centre (moved in place in ``xs``, ``ys``), gain and offset on its disk of radius
+    ``region`` (module docstring); returns (gain, offset, ep, noise, mass), NaN centres and ep where a fit fails,
+    the mass Σ (I − ``plate``)⁺ over the disk of the last step."""
+    height, width = image.shape
+    count = xs.shape[0]
+    gain = np.full(count, np.nan)
+    offset = np.full(count, np.nan)
+    ep = np.full(count, np.nan)
+    noise = np.full(count, np.nan)
+    mass = np.zeros(count)
+    last_entry = table.shape[0] - 2
+    region2 = region * region
+    m_matrix = np.empty((4, 4))
+    vector = np.empty(4)
+    jacobian = np.empty(4)
+    spread = np.empty((4, 4))
+    for m in range(count):
+        cx = xs[m]
+        cy = ys[m]
+        a = 0.0
+        b = 1.0
+        ok = True
+        for step in range(steps):
+            final = step == steps - 1
+            stride = 1 if final else COARSE_STRIDE
+            s11 = s1t = s1x = s1y = stt = stx = sty = sxx = sxy = syy = 0.0
+            e1 = et = ex = ey = ee = 0.0
+            pixels = 0
+            spread[:, :] = 0.0
+            y_first = max(0, math.ceil(cy - region))
+            y_last = min(height - 1, math.floor(cy + region))
+            for y in range(y_first, y_last + 1, stride):
+                dy = y - cy
+                half = region2 - dy * dy
+                if half < 0.0:
+                    continue
+                half = math.sqrt(half)
+                for x in range(max(0, math.ceil(cx - half)), min(width - 1, math.floor(cx + half)) + 1):
+                    dx = x - cx
+                    u = (dx * dx + dy * dy) * (1.0 / TABLE_STEP_PX2)
+                    k = min(int(u), last_entry)
+                    f = u - k
+                    t = table[k] + f * (table[k + 1] - table[k])
+                    s = slope[k] + f * (slope[k + 1] - slope[k])
+                    jx = -b * s * dx
+                    jy = -b * s * dy
+                    value = float(image[y, x])
+                    e = value - (a + b * t)
+                    if final:
+                        mass[m] += max(value - plate, 0.0)
+                        jacobian[0] = 1.0
+                        jacobian[1] = t
+                        jacobian[2] = jx
+                        jacobian[3] = jy
+                        for i in range(4):
+                            for j in range(i, 4):
+                                spread[i, j] += e * e * jacobian[i] * jacobian[j]
+                    s11 += 1.0
+                    s1t += t
+                    s1x += jx
+                    s1y += jy
+                    stt += t * t
+                    stx += t * jx
+                    sty += t * jy
+                    sxx += jx * jx
+                    sxy += jx * jy
+                    syy += jy * jy
+                    e1 += e
+                    et += e * t
+                    ex += e * jx
+                    ey += e * jy
+                    ee += e * e
+                    pixels += 1
+            if pixels < MIN_PIXELS:
+                ok = False
+                break
+            m_matrix[0, 0] = s11
+            m_matrix[0, 1] = m_matrix[1, 0] = s1t
+            m_matrix[0, 2] = m_matrix[2, 0] = s1x
+            m_matrix[0, 3] = m_matrix[3, 0] = s1y
+            m_matrix[1, 1] = stt
+            m_matrix[1, 2] = m_matrix[2, 1] = stx
+            m_matrix[1, 3] = m_matrix[3, 1] = sty
+            m_matrix[2, 2] = sxx
+            m_matrix[2, 3] = m_matrix[3, 2] = sxy
+            m_matrix[3, 3] = syy
+            vector[0] = e1
+            vector[1] = et
+            vector[2] = ex
+            vector[3] = ey
+            determinant = np.linalg.det(m_matrix)
+            if not abs(determinant) > 0.0:
+                ok = False
+                break
+            if final:
+                for i in range(4):
+                    for j in range(i):
+                        spread[i, j] = spread[j, i]
+                inverse = np.linalg.inv(m_matrix)
+                covariance = inverse @ spread @ inverse * (pixels / max(pixels - 4, 1))
+                noise[m] = math.sqrt(ee / max(pixels - 4, 1))
+                ep[m] = math.sqrt(max(0.5 * (covariance[2, 2] + covariance[3, 3]), 0.0))
+            delta = np.linalg.solve(m_matrix, vector)
+            a += delta[0]
+            b += delta[1]
+            cx += min(max(delta[2], -1.0), 1.0)
+            cy += min(max(delta[3], -1.0), 1.0)
+            if not b > 0.0:
+                ok = False
+                break
+        if ok:
+            xs[m] = cx
+            ys[m] = cy
+            gain[m] = b
+            offset[m] = a
+        else:
+            xs[m] = np.nan
+            ys[m] = np.nan
+            ep[m] = np.nan
+    return gain, offset, ep, noise, mass
+
+
+def _profile_about(
+    frame: np.ndarray,
+    xs: np.ndarray,
+    ys: np.ndarray,
+    reach: float,
+    min_pixels: int = 1,
+    measured: np.ndarray | None = None,
+    guard: float = 0.0,
+) -> RadialProfile | None:
+    """The mean radial profile of the spheres at (``xs``, ``ys``) (those ``measured``, default all; the others
+    bound their cells) out to ``reach`` (module docstring, step 1), or as far as its bins hold ``min_pixels``, over
+    the pixels ``guard`` px nearer to the sphere than to any other (:func:`radial_sums`)."""
+    bins = math.ceil(reach / PROFILE_BIN_PX)
+    starts, near = neighbours(xs, ys, 2.0 * reach + guard)
+    measured = np.ones(len(xs), dtype=bool) if measured is None else measured
+    total, distance, count = radial_sums(frame, xs, ys, measured, reach, guard, starts, near, PROFILE_BIN_PX, bins)
+    filled = count >= min_pixels
+    if filled.sum() < bins // 2:
+        return None
+    bins = int(np.flatnonzero(filled)[-1]) + 1
+    filled = filled[:bins]
+    r = distance[:bins][filled] / count[:bins][filled]
+    brightness = total[:bins][filled] / count[:bins][filled]
+    grid = (np.arange(bins) + 0.5) * PROFILE_BIN_PX
+    brightness = np.interp(grid, r, brightness)
+    window = 2 * round(0.5 * PROFILE_SMOOTHING_PX / PROFILE_BIN_PX) + 1
+    brightness = savgol_filter(brightness, window, 2, mode="interp")
+    # Start at r = 0 with a flat top: T′(0) = 0.
+    return RadialProfile(np.r_[0.0, grid], np.r_[brightness[0], brightness])
+
+
+def measure_profile(
+    frame: np.ndarray, diameter_px: float, separation_diameters: float, threshold: float, edge_width_px: float
+) -> RadialProfile | None:
+    """The spheres' mean radial profile in ``frame`` (module docstring, step 1); None for a frame without spheres
+    to measure it on."""
+    image = np.ascontiguousarray(frame, dtype=np.float64)
+    radius = 0.5 * diameter_px
+    seed = SymmetryLocator("radial-symmetry", diameter_px, separation_diameters, threshold).locate_array(image)
+    if len(seed) < 1:
+        return None
+    xs, ys = seed[:, 0].copy(), seed[:, 1].copy()
+    reach = radius + PROFILE_REACH_PX
+    profile = None
+    for round_index in range(PROFILE_ROUNDS):
+        profile = _profile_about(image, xs, ys, reach)
+        if profile is None or round_index == PROFILE_ROUNDS - 1:
+            break
+        table, slope = profile.tables()
+        region = max(radius - FIT_MARGIN_EDGE_WIDTHS * edge_width_px, 1.0)
+        fit_profiles(image, xs, ys, table, slope, region, FIT_STEPS, 0.0)
+        fitted = np.isfinite(xs) & np.isfinite(ys)
+        xs, ys = xs[fitted], ys[fitted]
+        if not len(xs):
+            return None
+    return profile
+
+
+SPACING_TO_DIAMETER = 1.1
+"""A first D from the spheres' typical spacing (:func:`spacing_px`), which exceeds D by 0–35 % at φ = 0.5–0.8."""
+OUTLINE_CONTRAST = 0.1
+"""The outline is the outermost edge of the profile across which it changes by this fraction of its range."""
+OUTLINE_SMOOTHING_PX = 0.5
+"""σ of the Gaussian smoothing of |T′| before its maxima are looked for (a tanh edge of w = 1.5 px keeps one)."""
+OUTLINE_MIN_PIXELS = 20
+OUTLINE_GUARD_PX = 4.0
+"""The outline's profile takes only pixels this much nearer to the sphere than to any other: beyond R, the edge of a
+neighbour in contact would otherwise brighten (or darken) the profile and move the outline out by 0.3 px."""
+OUTLINE_ROUNDS = 2
+
+
+def spacing_px(frame: np.ndarray) -> float | None:
+    """The spheres' typical centre-to-centre distance in ``frame`` (px): the highest maximum, beyond its first
+    minimum, of the frame's autocorrelation averaged over directions (each lag normalized by its overlap, lags up to
+    a third of the frame's shorter side) — the nearest neighbours' ring; None where it has none."""
+    image = np.asarray(frame, dtype=np.float64)
+    image = image - image.mean()
+    height, width = image.shape
+    spectrum = np.fft.rfft2(image, s=(2 * height, 2 * width))
+    correlation = np.fft.irfft2(spectrum * np.conj(spectrum), s=(2 * height, 2 * width))
+    most = min(height, width) // 3
+    lags_y = np.arange(0, most + 1)
+    lags_x = np.arange(-most, most + 1)
+    block = correlation[np.ix_(lags_y, lags_x % (2 * width))]
+    overlap = (height - lags_y)[:, None] * (width - np.abs(lags_x))[None, :]
+    distance = np.rint(np.hypot(lags_y[:, None], lags_x[None, :])).astype(np.int64)
+    inside = distance <= most
+    averaged = np.bincount(distance[inside], (block / overlap)[inside]) / np.bincount(distance[inside])
+    slope = np.diff(averaged)
+    minima = np.flatnonzero((slope[:-1] < 0) & (slope[1:] >= 0)) + 1
+    if not len(minima) or not averaged[0] > 0:
+        return None
+    maxima = np.flatnonzero((slope[minima[0] : -1] > 0) & (slope[minima[0] + 1 :] <= 0)) + minima[0] + 1
+    if not len(maxima):
+        return None
+    peak = int(maxima[np.argmax(averaged[maxima])])
+    # Parabola through the maximum and its neighbours.
+    left, middle, right = averaged[peak - 1 : peak + 2]
+    curvature = left - 2.0 * middle + right
+    return float(peak + (0.5 * (left - right) / curvature if curvature < 0 else 0.0))
+
+
+def outline_radius(profile: RadialProfile) -> float | None:
+    """The radius of the spheres' outline (px) from their profile measured out beyond it (where, beyond the outline,
+    every pixel shows the plate): the outermost local maximum of |T′| (smoothed, :data:`OUTLINE_SMOOTHING_PX`) across
+    which T changes, from 2 px inside to
+    2 px outside, by more than :data:`OUTLINE_CONTRAST` of its whole range, with a parabola through it and its
+    neighbours — whatever the look, a bright disk's edge or a dark rim against the plate. None if that edge lies
+    within 2 px of the profile's end (the plate beyond it not seen)."""
+    r, brightness = profile.r_px, profile.brightness
+    steepness = gaussian_filter1d(np.abs(np.gradient(brightness, r)), OUTLINE_SMOOTHING_PX / PROFILE_BIN_PX)
+    inner = steepness[1:-1]
+    peaks = np.flatnonzero((inner >= steepness[:-2]) & (inner > steepness[2:])) + 1
+    step = np.abs(np.interp(r[peaks] + 2.0, r, brightness) - np.interp(r[peaks] - 2.0, r, brightness))
+    edges = peaks[step > OUTLINE_CONTRAST * (brightness.max() - brightness.min())]
+    if not len(edges) or r[edges[-1]] > r[-1] - 2.0:
+        return None
+    k = int(edges[-1])
+    left, middle, right = steepness[k - 1 : k + 2]
+    curvature = left - 2.0 * middle + right
+    shift = 0.5 * (left - right) / curvature if curvature < 0 else 0.0
+    return float(r[k] + shift * (r[k + 1] - r[k]))
+
+
+def estimate_outline_diameter(frame: np.ndarray, separation_diameters: float, threshold: float) -> float | None:
+    """D in px from the outline of the spheres' mean image, for looks other than a bright disk: a first D from
+    their spacing (:func:`spacing_px` / :data:`SPACING_TO_DIAMETER`), then :data:`OUTLINE_ROUNDS` times the
+    radial-symmetry centres for that D (:class:`pipeline.symmetry.SymmetryLocator`), their profile out to 0.75 ×
+    the spacing, and D = 2 × its :func:`outline_radius`. None where the frame shows no spacing or no outline."""
+    spacing = spacing_px(frame)
+    if spacing is None:
+        return None
+    diameter = spacing / SPACING_TO_DIAMETER
+    image = np.ascontiguousarray(frame, dtype=np.float64)
+    for _ in range(OUTLINE_ROUNDS):
+        if not diameter > 4:
+            return None
+        found = SymmetryLocator("radial-symmetry", diameter, separation_diameters, threshold).locate_array(image)
+        if len(found) < 2:
+            return None
+        # Only spheres whose reach no sphere cut by the frame's edge enters (such a sphere may not be found, and its
+        # pixels would join their cells).
+        reach = 0.75 * spacing
+        margin = reach + diameter
+        height, width = image.shape
+        x, y = found[:, 0], found[:, 1]
+        clear = (x >= margin) & (x <= width - 1 - margin) & (y >= margin) & (y <= height - 1 - margin)
+        if not clear.any():
+            return None
+        profile = _profile_about(image, x.copy(), y.copy(), reach, OUTLINE_MIN_PIXELS, clear, OUTLINE_GUARD_PX)
+        radius = outline_radius(profile) if profile is not None else None
+        if radius is None:
+            return None
+        diameter = 2.0 * radius
+    return diameter
+
+
+class ProfileFitLocator:
+    """The profile method (module docstring) for the frames of one movie whose spheres look like ``profile``.
+
+    Parameters
+    ----------
+    diameter_px
+        D, px.
+    separation_diameters, threshold
+        Candidate search (:class:`pipeline.symmetry.SymmetryLocator`).
+    edge_width_px
+        w of the spheres' outline, px: the fit stays :data:`FIT_MARGIN_EDGE_WIDTHS` w inside R.
+    profile
+        The spheres' mean image (:func:`measure_profile`).
+    """
+
+    def __init__(
+        self,
+        diameter_px: float,
+        separation_diameters: float,
+        threshold: float,
+        edge_width_px: float,
+        profile: RadialProfile,
+        steps: int = FIT_STEPS,
+    ) -> None:
+        self.radius = 0.5 * diameter_px
+        self.symmetry = SymmetryLocator("radial-symmetry", diameter_px, separation_diameters, threshold)
+        self.region = max(self.radius - FIT_MARGIN_EDGE_WIDTHS * edge_width_px, 1.0)
+        self.profile = profile
+        self.table, self.slope = profile.tables()
+        self.steps = steps
+
+    def locate_array(self, frame: np.ndarray) -> np.ndarray:
+        """Every sphere of one grey frame as rows (x, y, mass, size, ecc, signal, ep); all finite."""
+        found = self.symmetry.candidates(frame)
+        if found is None or not len(found[0]):
+            return np.zeros((0, 7))
+        start_x, start_y, plate = found
+        x, y = start_x.copy(), start_y.copy()
+        _, _, ep, _, mass = fit_profiles(frame, x, y, self.table, self.slope, self.region, self.steps, plate)
+        return centre_rows(frame, x, y, start_x, start_y, mass, ep, plate, self.radius)
+
+
+__all__ = [
+    "ProfileFitLocator",
+    "RadialProfile",
+    "estimate_outline_diameter",
+    "fit_profiles",
+    "measure_profile",
+    "outline_radius",
+    "radial_sums",
+    "spacing_px",
+]

@@ -198,10 +198,12 @@ def _run_detect(args: argparse.Namespace) -> int:
         except ValueError as error:
             raise InputError(args.movie, f"frame {start}: {error}") from None
         light = None
-        # The profile method fits each sphere's gain: the light falling on it.
-        if config.flat_field and config.method != "profile" and first.frame() is not None:
+        if config.flat_field and first.frame() is not None:
             light = estimate_illumination(first.frame(), locator)
         if light is not None:
+            if config.method == "profile":
+                # The mean profile of spheres lit alike: measured again on the first frame divided by the light.
+                locator = make_locator(config, (first.frame() / light).astype(np.float32))
             locator = FlatFielded(locator, light)
             if not args.quiet:
                 print(

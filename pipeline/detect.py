@@ -74,9 +74,8 @@ class DetectConfig:
     method takes ``fast_steps`` Gauss–Newton steps, fitting each sphere's apparent size too with ``fit_size``
     (out-of-plane movies); the accurate one steps until no centre moves by more than ``tolerance_px``, or for at most
     ``iterations`` steps (the dense layer at φ = 0.80 needs about 20). With ``flat_field``, frames are divided by the
-    illumination estimated from the first one (:func:`estimate_illumination`; not for the profile method, which fits
-    each sphere's gain); with ``plate_map``, the fast method fits against the plate's static texture estimated from
-    the movie (:func:`estimate_plate`).
+    illumination estimated from the first one (:func:`estimate_illumination`); with ``plate_map``, the fast method
+    fits against the plate's static texture estimated from the movie (:func:`estimate_plate`).
     """
 
     method: Literal["fast", "accurate", "profile", "centroid", "radial-symmetry"]
@@ -548,7 +547,8 @@ def estimate_illumination(frame: np.ndarray, locator: Locator) -> np.ndarray | N
     fitted to the signals of the spheres at least D/2 inside the frame by least squares, once more without those
     3 standard deviations off, and kept if it fits them significantly better than a constant
     (:data:`ILLUMINATION_SIGNIFICANCE`) and if the plate between the spheres follows it: the regression of the bare
-    plate's pixels (transmittance above :data:`PLATE_BARE`, at least R inside the frame) on L must have a relative
+    plate's pixels (transmittance above :data:`PLATE_BARE` through the spheres found in the frame divided by L, at
+    least R inside the frame) on L must have a relative
     slope above :data:`ILLUMINATION_PLATE_SLOPE` (real light gives 1; the spheres' brightness following their height,
     0).
     Needs :data:`ILLUMINATION_MIN_SPHERES` spheres; the plate test needs :data:`ILLUMINATION_MIN_PLATE_PX` bare pixels.
@@ -591,7 +591,9 @@ def estimate_illumination(frame: np.ndarray, locator: Locator) -> np.ndarray | N
     if not np.all(light > 0.05):
         return None
     # Light falls on the plate too; a brightness that follows the spheres alone (their heights, out of the focal
-    # plane) leaves the plate flat.
+    # plane) leaves the plate flat. The plate is where no sphere is found in the frame divided by the light: dim
+    # spheres in a vignetted corner may have been missed before, and would pass for plate.
+    table = locator.locate_array((frame / light).astype(np.float32))
     radius_px, width_px = 0.5 * locator.config.diameter_px, locator.config.edge_width_px
     bare = transmittance(frame.shape, table[:, 0], table[:, 1], opacity_tables(radius_px, width_px)[0], radius_px)
     # Not within R of the frame's edge, where the cap of a sphere beyond it may be missed or misplaced.

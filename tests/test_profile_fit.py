@@ -10,10 +10,18 @@ import pytest
 from scipy.spatial import cKDTree
 
 from pipeline.cli import main
-from pipeline.detect import COLUMNS, estimated_diameter, make_locator, method_for_look
+from pipeline.detect import (
+    COLUMNS,
+    FlatFielded,
+    estimate_illumination,
+    estimated_diameter,
+    make_locator,
+    method_for_look,
+)
 from pipeline.profile_fit import estimate_outline_diameter, measure_profile, spacing_px
 from pipeline.store import open_run
-from synthetic.render import Camera, FrameInput
+from synthetic.render import Camera, FrameInput, frame_inputs
+from synthetic.simulate import simulate
 from tests.conftest import small_scene
 from tests.test_detect import _nearest, _pairs, config, rendered  # noqa: F401 - the shared rendered frames
 from tests.test_symmetry import specular_frames  # noqa: F401 - the specular frames
@@ -107,6 +115,29 @@ def test_the_fast_default_picks_the_profile_method_for_specular_spheres_only(ren
     assert method_for_look(frames[0][0], config(diameter_px=D))[0] == "fast"
     assert method_for_look(specular_frames[0][0], config(diameter_px=D))[0] == "profile"
     assert method_for_look(specular_frames[0][0], config(method="accurate", diameter_px=D))[0] == "accurate"
+
+
+def test_uneven_light_on_specular_spheres_is_found_and_divided_out():
+    """30 % vignetting dims the spheres in the corners below the candidates' threshold; the light is still fitted to
+    the spheres found, the plate test looks at the frame divided by it (where the dim spheres are found), and the
+    profile fitted to the flattened frame finds every sphere near the bound (without it: 93 % of them, 1.7 times
+    the bound, on the validation movie)."""
+    scene = small_scene("particles.phi=0.72", "run.frames=1", "camera.look=specular", "effects.illumination=true")
+    camera = Camera(scene)
+    _, inputs = frame_inputs(simulate(scene).truth, scene)
+    spheres = inputs[0]
+    expected = camera.expected(spheres)
+    image = camera.digitize(expected, 0)
+    crlb_x, _ = camera.crlb(spheres, expected)
+    light = estimate_illumination(image, _locator(image))
+    truth = camera.light / camera.light.mean()
+    assert light is not None and np.max(np.abs(light / truth - 1.0)) < 0.03
+    flat = FlatFielded(_locator((image / light).astype(np.float32)), light)
+    table = flat.locate_array(image)
+    inside = (spheres.x > D / 2) & (spheres.x < 511 - D / 2) & (spheres.y > D / 2) & (spheres.y < 511 - D / 2)
+    distance, match = cKDTree(table[:, :2]).query(np.column_stack([spheres.x, spheres.y]))
+    assert np.all(distance[inside] < 0.5)
+    assert np.median(np.abs(table[match, 0] - spheres.x)[inside] / crlb_x[inside]) < 1.1
 
 
 def test_uniform_and_empty_frames_give_no_detection():

@@ -10,10 +10,11 @@ sphere is fitted alone, on its disk of radius R − m, with m = :data:`FIT_MARGI
    the pixels of each sphere's Voronoi cell in bins of :data:`PROFILE_BIN_PX` of their distance from its centre,
    lightly smoothed (Savitzky–Golay) — the pixel-averaged image of the mean sphere, as the camera samples it. The
    centres are then fitted with it and the profile measured again about them (:data:`PROFILE_ROUNDS` in all).
-2. **Candidates** as for radial symmetry (:meth:`pipeline.symmetry.SymmetryLocator.candidates`): maxima of the shrunk
-   frame smoothed with σ = D/4.
+2. **Candidates** (:meth:`ProfileFitLocator.candidates`): maxima of the frame shrunk as for the fast method (D/s ≈
+   10 px) and correlated with the profile's matched filter (the profile within the fitted disk, less its mean).
 3. **Fit.** Gauss–Newton steps on the centre c, gain b and offset a of μ(p) = a + b T(|p − c|), T the profile
-   (tabulated in r²), over the pixels within R − m of the centre; steps but the last use every
+   (tabulated in r²), over the pixels within R − m of the centre and not within R + m of another (where
+   projections overlap, out of the plane, either may hide the other); steps but the last use every
    :data:`COARSE_STRIDE`-th row; centre steps are clipped to 1 px. b absorbs the light falling on the sphere, a the
    plate's glow through it.
 4. **Uncertainty.** ``ep`` from the sandwich covariance (JᵀJ)⁻¹ (Σ e² J Jᵀ) (JᵀJ)⁻¹ (H. White, Econometrica 48,
@@ -28,13 +29,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numba
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 from scipy.signal import savgol_filter
 
-from pipeline.edge_fit import neighbours
-from pipeline.symmetry import SymmetryLocator, centre_rows
+from pipeline.edge_fit import levels, neighbours, peaks, percentiles, separation_kernel, shrink, shrink_factor
+from pipeline.symmetry import TOP_PERCENTILE, SymmetryLocator, centre_rows
 
 PROFILE_BIN_PX = 0.1
 """Width of the profile's bins in r (px)."""
@@ -108,10 +110,14 @@ def radial_sums(image, xs, ys, measured, reach, guard, starts, near, bin_px, bin
 
 
 @numba.njit(nogil=True, cache=True, fastmath=True)
-def fit_profiles(image, xs, ys, table, slope, region, steps, plate):  # pragma: no cover - compiled
+def fit_profiles(image, xs, ys, table, slope, region, steps, plate, cover, starts, near):  # pragma: no cover
     """Fit every sphere's centre (moved in place in ``xs``, ``ys``), gain and offset on its disk of radius
     ``region`` (module docstring); returns (gain, offset, ep, noise, mass), NaN centres and ep where a fit fails,
-    the mass Σ (I − ``plate``)⁺ over the disk of the last step."""
+    the mass Σ (I − ``plate``)⁺ over the disk of the last step.
+
+    Pixels within ``cover`` of another centre among the sphere's neighbours (CSR lists ``starts``, ``near``) are left
+    out: where two projections overlap, either may hide the other. With ``cover`` = 2R − ``region`` no pixel of a
+    sphere's disk is left out for a neighbour in the plane (at 2R or more)."""
     height, width = image.shape
     count = xs.shape[0]
     gain = np.full(count, np.nan)
@@ -147,6 +153,13 @@ def fit_profiles(image, xs, ys, table, slope, region, steps, plate):  # pragma: 
                     continue
                 half = math.sqrt(half)
                 for x in range(max(0, math.ceil(cx - half)), min(width - 1, math.floor(cx + half)) + 1):
+                    hidden = False
+                    for i in range(starts[m], starts[m + 1]):
+                        n = near[i]
+                        if (x - xs[n]) ** 2 + (y - ys[n]) ** 2 < cover * cover:
+                            hidden = True
+                    if hidden:
+                        continue
                     dx = x - cx
                     u = (dx * dx + dy * dy) * (1.0 / TABLE_STEP_PX2)
                     k = min(int(u), last_entry)
@@ -281,7 +294,8 @@ def measure_profile(
             break
         table, slope = profile.tables()
         region = max(radius - FIT_MARGIN_EDGE_WIDTHS * edge_width_px, 1.0)
-        fit_profiles(image, xs, ys, table, slope, region, FIT_STEPS, 0.0)
+        starts, near = neighbours(xs, ys, 2.0 * radius)
+        fit_profiles(image, xs, ys, table, slope, region, FIT_STEPS, 0.0, 2.0 * radius - region, starts, near)
         fitted = np.isfinite(xs) & np.isfinite(ys)
         xs, ys = xs[fitted], ys[fitted]
         if not len(xs):
@@ -396,7 +410,7 @@ class ProfileFitLocator:
     diameter_px
         D, px.
     separation_diameters, threshold
-        Candidate search (:class:`pipeline.symmetry.SymmetryLocator`).
+        Candidate search (:meth:`candidates`).
     edge_width_px
         w of the spheres' outline, px: the fit stays :data:`FIT_MARGIN_EDGE_WIDTHS` w inside R.
     profile
@@ -413,20 +427,61 @@ class ProfileFitLocator:
         steps: int = FIT_STEPS,
     ) -> None:
         self.radius = 0.5 * diameter_px
-        self.symmetry = SymmetryLocator("radial-symmetry", diameter_px, separation_diameters, threshold)
+        self.factor = shrink_factor(diameter_px)
+        self.separation = separation_diameters * diameter_px / self.factor
+        self.dilation = separation_kernel(max(1, round(0.5 * self.separation)))
+        self.threshold = threshold
         self.region = max(self.radius - FIT_MARGIN_EDGE_WIDTHS * edge_width_px, 1.0)
         self.profile = profile
         self.table, self.slope = profile.tables()
+        self.matched = self._matched_kernel()
         self.steps = steps
+
+    def _matched_kernel(self) -> np.ndarray:
+        """The profile within the fitted disk, shrunk like the frame about a shrunk pixel's centre, less its mean
+        over the disk and scaled to unit norm: the matched filter of a sphere's interior on the shrunk frame."""
+        factor = self.factor
+        half = math.ceil(self.region / factor)
+        side = (2 * half + 1) * factor
+        centre = half * factor + 0.5 * (factor - 1)
+        yy, xx = np.mgrid[0:side, 0:side]
+        r = np.hypot(xx - centre, yy - centre)
+        inside = r <= self.region
+        image = np.where(inside, np.interp(r, self.profile.r_px, self.profile.brightness), 0.0)
+        kernel = shrink(image.astype(np.float32), factor)
+        disk = shrink(inside.astype(np.float32), factor) > 0.5
+        kernel = np.where(disk, kernel - kernel[disk].mean(), 0.0)
+        return (kernel / max(float(np.sqrt(np.sum(kernel**2))), 1e-12)).astype(np.float32)
+
+    def candidates(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """Candidate centres (x, y) and the plate level (the shrunk frame's 5th percentile); None for a uniform
+        frame. The candidates are the maxima of the shrunk frame's correlation with :meth:`_matched_kernel`, at least
+        ``separation_diameters`` · D apart and above the fraction ``threshold`` of the way from its median to its
+        :data:`pipeline.symmetry.TOP_PERCENTILE` th percentile: the highlight's fine structure keeps two overlapping
+        projections apart where a smoothed frame would merge them."""
+        small = shrink(frame, self.factor).astype(np.float32, copy=False)
+        response = cv2.filter2D(small, cv2.CV_32F, self.matched, borderType=cv2.BORDER_REFLECT)
+        middle, top = percentiles(response, (50.0, TOP_PERCENTILE))
+        if not top > middle:
+            return None
+        dilated = cv2.dilate(response, self.dilation)
+        level = middle + self.threshold * (top - middle)
+        xs, ys = peaks(response, dilated, level, self.separation, self.factor)
+        return xs, ys, levels(small)[0]
 
     def locate_array(self, frame: np.ndarray) -> np.ndarray:
         """Every sphere of one grey frame as rows (x, y, mass, size, ecc, signal, ep); all finite."""
-        found = self.symmetry.candidates(frame)
+        found = self.candidates(frame)
         if found is None or not len(found[0]):
             return np.zeros((0, 7))
         start_x, start_y, plate = found
         x, y = start_x.copy(), start_y.copy()
-        _, _, ep, _, mass = fit_profiles(frame, x, y, self.table, self.slope, self.region, self.steps, plate)
+        # Only overlapping projections are closer than 2R; their shared pixels are left out of both fits.
+        starts, near = neighbours(x, y, 2.0 * self.radius)
+        cover = 2.0 * self.radius - self.region
+        _, _, ep, _, mass = fit_profiles(
+            frame, x, y, self.table, self.slope, self.region, self.steps, plate, cover, starts, near
+        )
         return centre_rows(frame, x, y, start_x, start_y, mass, ep, plate, self.radius)
 
 

@@ -179,8 +179,11 @@ def test_one_sphere_is_found_where_it_is_in_16_bit_and_saturated_frames(override
     assert abs(table.x[0] - 200.3) < 0.01 and abs(table.y[0] - 150.7) < 0.01, (label, table)
 
 
-def test_two_spheres_in_contact_are_both_found():
-    xs, ys = [250.2, 250.2 + D], [260.4, 260.4]
+@pytest.mark.parametrize("separation_d", [1.0, 0.8])
+def test_two_spheres_in_contact_and_overlapping_at_0_8_d_are_both_found(separation_d):
+    """At 0.8 D one projection hides part of the other's disk; those pixels are left out of both fits (with them,
+    the hidden sphere was placed 0.077 px off)."""
+    xs, ys = [250.2, 250.2 + separation_d * D], [260.4, 260.4]
     image = _specular(_pairs(xs, ys), *QUIET)
     table = _locator(image).locate(image)
     assert len(table) == 2 and np.isfinite(table.to_numpy()).all()

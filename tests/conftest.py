@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pytest
@@ -53,4 +54,18 @@ def movie(tmp_path_factory) -> tuple[Path, Path]:
     truth, avi = folder / "truth.h5", folder / "movie.avi"
     simulate_truth(truth, 6)
     assert main(["render", str(truth), "-o", str(avi), "--quiet", "--no-crlb"]) == 0
+    return truth, avi
+
+
+@pytest.fixture(scope="session")
+def specular_movie(movie, tmp_path_factory) -> tuple[Path, Path]:
+    """The truth of :func:`movie` (a copy, which the render records its camera in) and its AVI drawn with the
+    specular look (no CRLB)."""
+    from pipeline.cli import main
+
+    folder = tmp_path_factory.mktemp("specular")
+    truth, avi = folder / "truth.h5", folder / "specular.avi"
+    shutil.copyfile(movie[0], truth)
+    arguments = ["render", str(truth), "-o", str(avi), "--set", "camera.look=specular", "--no-crlb", "--quiet"]
+    assert main(arguments) == 0
     return truth, avi

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import shutil
 
 import numpy as np
 import pytest
@@ -191,15 +190,10 @@ def test_two_spheres_in_contact_and_overlapping_at_0_8_d_are_both_found(separati
         assert _nearest(table, x, y)[1] < 0.01, table
 
 
-def test_detect_fits_a_specular_movie_with_its_profile_by_default(movie, tmp_path, capsys):
+def test_detect_fits_a_specular_movie_with_its_profile_by_default(specular_movie, tmp_path, capsys):
     """No option given: D from the spheres' outline (the disk fit takes the highlight for a small disk), then the
     profile method, which finds every sphere."""
-    shared, _ = movie
-    truth = tmp_path / "truth.h5"
-    shutil.copyfile(shared, truth)
-    specular = tmp_path / "specular.avi"
-    arguments = ["render", str(truth), "-o", str(specular), "--set", "camera.look=specular", "--no-crlb", "--quiet"]
-    assert main(arguments) == 0
+    truth, specular = specular_movie
     out = tmp_path / "run.h5"
     assert main(["detect", str(specular), "-o", str(out), "--frames", "0:3"]) == 0
     err = capsys.readouterr().err.splitlines()

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import shutil
-
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -124,15 +122,10 @@ def test_the_unexplained_light_tells_the_disk_look_from_the_specular_one_with_d_
     assert disk < 2.0 < DISK_MODEL_MAX_UNEXPLAINED < specular, (disk, guess, specular)
 
 
-def test_detect_notes_a_specular_movie_fitted_with_the_disk_model(movie, tmp_path, capsys):
+def test_detect_notes_a_specular_movie_fitted_with_the_disk_model(specular_movie, tmp_path, capsys):
     """Asked for the accurate (disk) fit of specular spheres, ``grainpipe detect`` does it and names the method for
     their look."""
-    shared, _ = movie
-    truth = tmp_path / "truth.h5"
-    shutil.copyfile(shared, truth)
-    specular = tmp_path / "specular.avi"
-    arguments = ["render", str(truth), "-o", str(specular), "--set", "camera.look=specular", "--no-crlb", "--quiet"]
-    assert main(arguments) == 0
+    _, specular = specular_movie
     arguments = ["--frames", "0:1", "--method", "accurate", "--diameter-px", "40.65"]
     assert main(["detect", str(specular), "-o", str(tmp_path / "run.h5"), *arguments]) == 0
     notes = [line for line in capsys.readouterr().err.splitlines() if "may not be the bright disks" in line]

@@ -120,11 +120,11 @@ def _add_detect_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--method",
         choices=("fast", "accurate", "profile", "centroid", "radial-symmetry"),
-        help="fast: the ideal particle fitted on each sphere's edge (hundreds of frames/s), or, where the first "
-        "frame's spheres are not bright disks, the profile method; accurate: the whole frame's model jointly; "
-        "profile: each sphere fitted inside its outline with the radial profile measured on the first frame (e.g. "
-        "a specular sphere's highlight ring); centroid, radial-symmetry: model-free centres of radially symmetric "
-        "images (default: the configuration's, fast)",
+        help="fast: the ideal particle fitted on each sphere's edge (hundreds of frames/s); accurate: the whole "
+        "frame's model jointly; profile: each sphere fitted inside its outline with the radial profile measured on "
+        "the first frame (e.g. a specular sphere's highlight ring); centroid, radial-symmetry: model-free centres "
+        "of radially symmetric images (default: the configuration's, fast, or profile where the first frame's "
+        "spheres are not bright disks)",
     )
     parser.add_argument(
         "--workers",
@@ -183,7 +183,8 @@ def _run_detect(args: argparse.Namespace) -> int:
                     "(give --diameter-px to set it)",
                     file=sys.stderr,
                 )
-        method, share = method_for_look(first.frame(), config)
+        # The default picks the method for the look; one asked for by name is kept.
+        method, share = (config.method, math.nan) if args.method else method_for_look(first.frame(), config)
         if method != config.method:
             config = dataclasses.replace(config, method=method)
             if not args.quiet:

@@ -21,6 +21,9 @@ sphere is fitted alone, on its disk of radius R − m, with m = :data:`FIT_MARGI
    817 (1980)), e the residuals, x and y averaged: the shot noise of the bright highlight, where the information
    lies, exceeds the mean residual variance that σ̂² (JᵀJ)⁻¹ would assume (that ``ep`` was 1.3 times too small).
 
+The same profile, measured out beyond the spheres in their cells, gives D where the bright-disk fit cannot
+(:func:`estimate_outline_diameter`): beyond its outline every pixel of a sphere's cell shows the plate.
+
 Units: pixels, origin at the centre of pixel (0, 0), x to the right, y down; levels in the frame's digital numbers.
 """
 
@@ -304,7 +307,8 @@ def measure_profile(
 
 
 SPACING_TO_DIAMETER = 1.1
-"""A first D from the spheres' typical spacing (:func:`spacing_px`), which exceeds D by 0–35 % at φ = 0.5–0.8."""
+"""A first D from the spheres' typical spacing (:func:`spacing_px`), which exceeded D by 3–27 % on the paper window's
+movies at φ = 0.5–0.8 (in and out of the plane, disk and specular looks)."""
 OUTLINE_CONTRAST = 0.1
 """The outline is the outermost edge of the profile across which it changes by this fraction of its range."""
 OUTLINE_SMOOTHING_PX = 0.5
@@ -350,10 +354,9 @@ def spacing_px(frame: np.ndarray) -> float | None:
 def outline_radius(profile: RadialProfile) -> float | None:
     """The radius of the spheres' outline (px) from their profile measured out beyond it (where, beyond the outline,
     every pixel shows the plate): the outermost local maximum of |T′| (smoothed, :data:`OUTLINE_SMOOTHING_PX`) across
-    which T changes, from 2 px inside to
-    2 px outside, by more than :data:`OUTLINE_CONTRAST` of its whole range, with a parabola through it and its
-    neighbours — whatever the look, a bright disk's edge or a dark rim against the plate. None if that edge lies
-    within 2 px of the profile's end (the plate beyond it not seen)."""
+    which T changes, from 2 px inside to 2 px outside, by more than :data:`OUTLINE_CONTRAST` of its whole range,
+    with a parabola through it and its neighbours — whatever the look, a bright disk's edge or a dark rim against
+    the plate. None if that edge lies within 2 px of the profile's end (the plate beyond it not seen)."""
     r, brightness = profile.r_px, profile.brightness
     steepness = gaussian_filter1d(np.abs(np.gradient(brightness, r)), OUTLINE_SMOOTHING_PX / PROFILE_BIN_PX)
     inner = steepness[1:-1]

@@ -387,8 +387,9 @@ def estimated_diameter(frame: np.ndarray, config: DetectConfig) -> tuple[float, 
     """D in px for a movie whose D is not known, and how it was found: the bright-disk fit
     (:func:`estimate_diameter`), unless the outline of the spheres' mean image
     (:func:`pipeline.profile_fit.estimate_outline_diameter`) differs from it by more than
-    :data:`OUTLINE_DISAGREEMENT` — the specular look, whose highlight the disk fit takes for a 5.7-px disk. On the
-    paper window (D = 40.65 px, φ = 0.5–0.8) the outline gives 40.67–40.70 px on the disk and specular looks.
+    :data:`OUTLINE_DISAGREEMENT` — the specular look, whose highlight the disk fit takes for a 5.4–6.0-px disk. On
+    the paper window (D = 40.65 px, φ = 0.5–0.8) the outline gives 40.66–40.70 px on the disk look and 40.67–40.68
+    on the specular one.
 
     Raises
     ------

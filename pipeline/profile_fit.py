@@ -115,18 +115,15 @@ def radial_sums(image, xs, ys, measured, reach, guard, starts, near, bin_px, bin
 @numba.njit(nogil=True, cache=True, fastmath=True)
 def fit_profiles(image, xs, ys, table, slope, region, steps, plate, cover, starts, near):  # pragma: no cover
     """Fit every sphere's centre (moved in place in ``xs``, ``ys``), gain and offset on its disk of radius
-    ``region`` (module docstring); returns (gain, offset, ep, noise, mass), NaN centres and ep where a fit fails,
-    the mass Σ (I − ``plate``)⁺ over the disk of the last step.
+    ``region`` (module docstring); returns (ep, mass), NaN centres and ep where a fit fails, the mass
+    Σ (I − ``plate``)⁺ over the disk of the last step.
 
     Pixels within ``cover`` of another centre among the sphere's neighbours (CSR lists ``starts``, ``near``) are left
     out: where two projections overlap, either may hide the other. With ``cover`` = 2R − ``region`` no pixel of a
     sphere's disk is left out for a neighbour in the plane (at 2R or more)."""
     height, width = image.shape
     count = xs.shape[0]
-    gain = np.full(count, np.nan)
-    offset = np.full(count, np.nan)
     ep = np.full(count, np.nan)
-    noise = np.full(count, np.nan)
     mass = np.zeros(count)
     last_entry = table.shape[0] - 2
     region2 = region * region
@@ -144,7 +141,7 @@ def fit_profiles(image, xs, ys, table, slope, region, steps, plate, cover, start
             final = step == steps - 1
             stride = 1 if final else COARSE_STRIDE
             s11 = s1t = s1x = s1y = stt = stx = sty = sxx = sxy = syy = 0.0
-            e1 = et = ex = ey = ee = 0.0
+            e1 = et = ex = ey = 0.0
             pixels = 0
             spread[:, :] = 0.0
             y_first = max(0, math.ceil(cy - region))
@@ -196,7 +193,6 @@ def fit_profiles(image, xs, ys, table, slope, region, steps, plate, cover, start
                     et += e * t
                     ex += e * jx
                     ey += e * jy
-                    ee += e * e
                     pixels += 1
             if pixels < MIN_PIXELS:
                 ok = False
@@ -225,7 +221,6 @@ def fit_profiles(image, xs, ys, table, slope, region, steps, plate, cover, start
                         spread[i, j] = spread[j, i]
                 inverse = np.linalg.inv(m_matrix)
                 covariance = inverse @ spread @ inverse * (pixels / max(pixels - 4, 1))
-                noise[m] = math.sqrt(ee / max(pixels - 4, 1))
                 ep[m] = math.sqrt(max(0.5 * (covariance[2, 2] + covariance[3, 3]), 0.0))
             delta = np.linalg.solve(m_matrix, vector)
             a += delta[0]
@@ -238,13 +233,11 @@ def fit_profiles(image, xs, ys, table, slope, region, steps, plate, cover, start
         if ok:
             xs[m] = cx
             ys[m] = cy
-            gain[m] = b
-            offset[m] = a
         else:
             xs[m] = np.nan
             ys[m] = np.nan
             ep[m] = np.nan
-    return gain, offset, ep, noise, mass
+    return ep, mass
 
 
 def _profile_about(
@@ -482,7 +475,7 @@ class ProfileFitLocator:
         # Only overlapping projections are closer than 2R; their shared pixels are left out of both fits.
         starts, near = neighbours(x, y, 2.0 * self.radius)
         cover = 2.0 * self.radius - self.region
-        _, _, ep, _, mass = fit_profiles(
+        ep, mass = fit_profiles(
             frame, x, y, self.table, self.slope, self.region, self.steps, plate, cover, starts, near
         )
         return centre_rows(frame, x, y, start_x, start_y, mass, ep, plate, self.radius)

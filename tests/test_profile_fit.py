@@ -69,7 +69,7 @@ def test_ep_matches_the_scatter_over_noise_draws():
 
 
 def test_the_dense_specular_layer_is_fitted_below_the_radial_symmetry_error(specular_frames):  # noqa: F811
-    """Every sphere of the specular layer at φ = 0.72 found, at a median 0.91 / 0.93 × the Cramér–Rao bound here
+    """Every sphere of the specular layer at φ = 0.72 found, at a median 0.87 / 0.93 × the Cramér–Rao bound here
     (radial symmetry: 1.17); the fit ignores the outline and the neighbours, which carry little of the information."""
     locator = _locator(specular_frames[0][0])
     ratios, found, total = [], 0, 0

@@ -30,8 +30,11 @@ The accurate method:
 3. **Fit.** The frame is modelled as the plate with every sphere composited on it,
    μ = B (1 − α) + A f per sphere (:mod:`pipeline.particle_model`), and each sphere's centre and peak A are refined by
    Gauss–Newton steps on the residual of the whole model, so touching and overlapping neighbours are accounted for
-   (block-Jacobi: all spheres step together, then the model is redrawn). After half the steps, blobs left in the
-   residual (chiefly spheres cut by the frame's edge, whose light would pull their neighbours) join the fit.
+   (block-Jacobi: all spheres step together, then the model is redrawn). After half the steps, the spheres the
+   model still lacks join the fit, started at the maxima of the squared residual one more sphere would remove
+   (:meth:`JointFitLocator.missing`): caps of spheres beyond the frame's edge, whose light would pull their
+   neighbours, and, out of the focal plane, spheres partly hidden by a nearer one or sharing one candidate with it.
+   Of two fits closer than ``separation_diameters`` · D (two starts on one sphere), the less certain is dropped.
 4. **Uncertainty.** ``ep`` is the standard error of the centre from the fit, √(σ̂² [(JᵀJ)⁻¹]), σ̂² the residual
    variance of the sphere's pixels, averaged over x and y.
 
@@ -61,6 +64,11 @@ from pipeline.profile_fit import ProfileFitLocator, estimate_outline_diameter, m
 from pipeline.symmetry import SymmetryLocator
 
 COLUMNS = ("x", "y", "mass", "size", "ecc", "signal", "ep")
+MISSING_GAIN = 0.02
+"""A start for a sphere the model lacks must remove at least this fraction of the squared residual a whole sphere
+on the plate would (:meth:`JointFitLocator.missing`): a cap whose centre lies 0.9 R beyond the frame's edge shows
+about that much. Caps left out pull their neighbours' fits and so the estimate of D: at 0.1 it came out 0.05 px
+low on the paper window at φ = 0.72 and 0.11 px low at 0.80 (D = 40.65 px), at 0.02 within 0.01 and 0.05."""
 
 
 @dataclass(frozen=True)
@@ -197,11 +205,9 @@ class JointFitLocator:
         low, high = np.percentile(frame, [5.0, 99.5])
         return float(low), float(high)
 
-    def candidates(
-        self, image: np.ndarray, level: float, contrast: float, known: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def candidates(self, image: np.ndarray, level: float, contrast: float) -> tuple[np.ndarray, np.ndarray]:
         """Sub-pixel starting centres (x, y) of bright blobs in a float32 image: local maxima of the smoothed image
-        above ``level`` + ``threshold`` · ``contrast``, at least the separation apart and from the ``known`` centres."""
+        above ``level`` + ``threshold`` · ``contrast``, at least the separation apart."""
         sigma = self.config.smoothing_diameters * self.config.diameter_px
         smooth = cv2.GaussianBlur(image, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
         peaks = (smooth >= cv2.dilate(smooth, self.peak_kernel)) & (smooth > level + self.config.threshold * contrast)
@@ -209,20 +215,48 @@ class JointFitLocator:
         if len(rows) == 0:
             return np.zeros(0), np.zeros(0)
         # Flat tops give several equal maxima: keep the brightest of any group closer than the separation.
-        order = np.argsort(-smooth[rows, cols], kind="stable")
-        rows, cols = rows[order], cols[order]
-        points = np.column_stack([cols, rows]).astype(float)
-        reach = self.config.separation_diameters * self.config.diameter_px
-        keep = np.ones(len(rows), dtype=bool)
-        if known is not None and len(known):
-            keep &= ~np.isfinite(cKDTree(known).query(points, distance_upper_bound=reach)[0])
-        for index, neighbours in enumerate(cKDTree(points).query_ball_point(points, reach)):
-            if keep[index]:
-                for other in neighbours:
-                    if other > index:
-                        keep[other] = False
-        rows, cols = rows[keep], cols[keep]
+        rows, cols = _highest_apart(smooth, rows, cols, self.config.separation_diameters * self.config.diameter_px)
         return cols + _vertex(smooth, rows, cols, axis=1), rows + _vertex(smooth, rows, cols, axis=0)
+
+    def missing(
+        self, image: np.ndarray, plate: float, top: float, xs: np.ndarray, ys: np.ndarray, amps: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Starts (x, y) for the spheres the fitted model of ``image`` still lacks, centres beyond the frame's edge
+        included.
+
+        A sphere of peak ``top`` composited over the model μ at p changes it by c t_p, t_p(q) = α(q − p) (top − μ(q)),
+        and removes (Σ r t_p)² / Σ t_p² of the squared residual r = I − μ at the best c = Σ r t_p / Σ t_p²: both
+        sums are correlations of the frame with the template α (or α²), so the whole map costs two filterings. Its
+        local maxima at least the separation apart are starts where the removed residual is at least
+        :data:`MISSING_GAIN` of a whole sphere's on the plate, (top − B)² Σ α², and 0.5 < c < 1.5: a sphere half
+        hidden by a nearer one out of the plane, one that shares a single candidate with an overlapping neighbour
+        (whose fit then sits between them), a cap of one beyond the frame's edge. A start next to a sphere the model
+        has already explains little and falls below the bound; one within R/2 of a fitted centre is that sphere's own
+        misfit (the wider edge of a saturated disk) and is left out."""
+        kernel = np.ascontiguousarray(self.templates.alpha[0, 0], dtype=np.float32)
+        pad = self.templates.centre
+        model = self.model(image.shape, plate, xs, ys, amps)
+        change = np.maximum(np.float32(top) - model, 0.0)
+        weighted = cv2.copyMakeBorder(change * (image - model), pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0.0)
+        squared = cv2.copyMakeBorder(change * change, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0.0)
+        numerator = cv2.filter2D(weighted, cv2.CV_32F, kernel, borderType=cv2.BORDER_CONSTANT)
+        denominator = cv2.filter2D(squared, cv2.CV_32F, kernel * kernel, borderType=cv2.BORDER_CONSTANT)
+        full = (top - plate) ** 2 * float(np.sum(kernel.astype(np.float64) ** 2))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scale = numerator / denominator
+            gain = np.where((scale > 0.5) & (scale < 1.5), numerator * scale, 0.0).astype(np.float32)
+        peaks = (gain >= cv2.dilate(gain, self.peak_kernel)) & (gain > MISSING_GAIN * full)
+        rows, cols = np.nonzero(peaks)
+        if len(rows) == 0:
+            return np.zeros(0), np.zeros(0)
+        rows, cols = _highest_apart(gain, rows, cols, self.config.separation_diameters * self.config.diameter_px)
+        starts = np.column_stack([cols, rows]).astype(float) - pad
+        if len(xs):
+            reach = 0.25 * self.config.diameter_px
+            starts = starts[
+                ~np.isfinite(cKDTree(np.column_stack([xs, ys])).query(starts, distance_upper_bound=reach)[0])
+            ]
+        return starts[:, 0], starts[:, 1]
 
     def model(
         self, shape: tuple[int, int], plate: float, xs: np.ndarray, ys: np.ndarray, amps: np.ndarray
@@ -294,18 +328,10 @@ class JointFitLocator:
             return None
         amps = np.full(len(xs), top, dtype=np.float64)
         start_x, start_y = xs.copy(), ys.copy()
-        # Half the steps, then spheres the model still misses (most often those cut by the frame's edge, whose
-        # unmodelled light would pull their neighbours) are added from the residual, then the other half.
         first = max(1, self.config.iterations // 2)
         plate, xs, ys, amps, variances = self._fit(image, plate, xs, ys, amps, first)
-        residual = image - self.model(image.shape, plate, xs, ys, amps)
-        extra_x, extra_y = self.candidates(residual, 0.0, 0.3 * (top - plate), known=np.column_stack([xs, ys]))
+        extra_x, extra_y = self.missing(image, plate, top, xs, ys, amps)
         if len(extra_x):
-            # A blob against the frame's edge is a sphere whose centre lies beyond it: start half a radius outside.
-            height, width = image.shape
-            push = 0.25 * self.config.diameter_px
-            extra_x = np.where(extra_x < 1, -push, np.where(extra_x > width - 2, width - 1 + push, extra_x))
-            extra_y = np.where(extra_y < 1, -push, np.where(extra_y > height - 2, height - 1 + push, extra_y))
             xs, ys = np.concatenate([xs, extra_x]), np.concatenate([ys, extra_y])
             amps = np.concatenate([amps, np.full(len(extra_x), top)])
             start_x, start_y = np.concatenate([start_x, extra_x]), np.concatenate([start_y, extra_y])
@@ -314,6 +340,9 @@ class JointFitLocator:
         moved = np.hypot(xs - start_x, ys - start_y)
         good = np.isfinite(xs) & np.isfinite(ys) & (moved < limit) & (amps > plate)
         good &= np.all(np.isfinite(variances), axis=1)
+        kept = np.flatnonzero(good)
+        distance = self.config.separation_diameters * self.config.diameter_px
+        good[kept] = _first_of_pairs(xs[kept], ys[kept], variances[kept], distance)
         return image, plate, xs[good], ys[good], amps[good], variances[good]
 
     def locate(self, frame: np.ndarray) -> pd.DataFrame:
@@ -805,6 +834,36 @@ def bright_share(frame: np.ndarray, table: np.ndarray, diameter_px: float) -> fl
         return float("nan")
     low, high = np.percentile(frame, [5.0, 99.5])
     return float(np.mean(frame[inside] > 0.5 * (low + high)))
+
+
+def _highest_apart(
+    field: np.ndarray, rows: np.ndarray, cols: np.ndarray, reach: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The maxima (rows, cols) of ``field``, highest first, without those closer than ``reach`` px to a higher one
+    (flat tops give several equal maxima)."""
+    order = np.argsort(-field[rows, cols], kind="stable")
+    rows, cols = rows[order], cols[order]
+    keep = np.ones(len(rows), dtype=bool)
+    points = np.column_stack([cols, rows])
+    for index, neighbours in enumerate(cKDTree(points).query_ball_point(points, reach)):
+        if keep[index]:
+            for other in neighbours:
+                if other > index:
+                    keep[other] = False
+    return rows[keep], cols[keep]
+
+
+def _first_of_pairs(xs: np.ndarray, ys: np.ndarray, variances: np.ndarray, distance: float) -> np.ndarray:
+    """Which fits to keep where two lie closer than ``distance`` px (two starts that found one sphere): of each such
+    pair, the one with the smaller position variance."""
+    keep = np.ones(len(xs), dtype=bool)
+    if len(xs) < 2:
+        return keep
+    spread = variances.sum(axis=1)
+    for a, b in sorted(cKDTree(np.column_stack([xs, ys])).query_pairs(distance)):
+        if keep[a] and keep[b]:
+            keep[b if spread[b] > spread[a] else a] = False
+    return keep
 
 
 def _vertex(image: np.ndarray, rows: np.ndarray, cols: np.ndarray, axis: int) -> np.ndarray:

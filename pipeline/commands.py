@@ -338,7 +338,11 @@ def _note_look(frame: np.ndarray, locator: Any, config: DetectConfig, start: int
             seen += " and the model fits no sphere"
         elif math.isfinite(unexplained):  # NaN: a frame without noise to compare with
             seen += f" and the model leaves {unexplained:.1f} times the pixel noise unexplained (1-2)"
-        hints += ", for spheres moving out of the focal plane --set fit_size=true"
+        if config.method != "accurate":
+            hints += (
+                ", for spheres moving out of the focal plane --method accurate (it finds the most of those partly"
+                " hidden) or --set fit_size=true"
+            )
     print(
         f"note: the spheres of frame {start} may not be the bright disks in the focal plane that --method "
         f"{config.method} fits: {seen}; {hints}",

@@ -79,7 +79,8 @@ class DetectConfig:
     last three use only D, ``separation_diameters`` and ``threshold``, the profile method ``edge_width_px`` too, to
     keep its fit 2w inside the outline). ``diameter_px`` and ``edge_width_px`` describe the ideal particle fitted,
     [1 − tanh((r − D/2)/w)]/2 (``diameter_px`` 0: estimate D from the movie, :func:`estimated_diameter`). The fast
-    method takes ``fast_steps`` Gauss–Newton steps, fitting each sphere's apparent size too with ``fit_size``
+    method takes ``fast_steps`` Gauss–Newton steps, the last on every ``fast_last_stride``-th row (2: real time on
+    the paper window, 1: 1.4 times more accurate), fitting each sphere's apparent size too with ``fit_size``
     (out-of-plane movies); the accurate one steps until no centre moves by more than ``tolerance_px``, or for at most
     ``iterations`` steps (the dense layer at φ = 0.80 needs about 20). With ``flat_field``, frames are divided by the
     illumination estimated from the first one (:func:`estimate_illumination`); with ``plate_map``, the fast method
@@ -94,6 +95,7 @@ class DetectConfig:
     separation_diameters: float = bounded(gt=0, le=1.5)
     threshold: float = bounded(gt=0, lt=1)
     fast_steps: int = bounded(ge=1, le=20)
+    fast_last_stride: int = bounded(ge=1, le=4)
     fit_size: bool
     flat_field: bool
     plate_map: bool
@@ -469,6 +471,7 @@ class FastLocator:
             separation_diameters=config.separation_diameters,
             threshold=config.threshold,
             steps=config.fast_steps,
+            last_stride=config.fast_last_stride,
             fit_size=config.fit_size,
             plate_map=plate_map,
         )

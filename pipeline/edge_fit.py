@@ -31,7 +31,8 @@ pixels instead of the whole frame, and all the work is in compiled loops over th
    the step (block Jacobi), then solves the normal equations of its centre, its peak A and its local plate level B
    (which absorbs slow illumination gradients) — and, with ``fit_size``, of its apparent radius, about which its
    annulus is then taken. Steps are clipped to 1 px; all but the last use every :data:`COARSE_STRIDE`-th row, and
-   the last narrows the annulus to :data:`FINE_HALF_WIDTH_PX` about a centre that is already close. A fit that
+   the last every ``last_stride``-th (the accuracy knob) and narrows the annulus to :data:`FINE_HALF_WIDTH_PX`
+   about a centre that is already close. A fit that
    failed from its chord start (in a cluster of overlapping projections a chord may cross other spheres' edges)
    starts again from its candidate.
 4. **Hidden spheres.** A sphere whose projection overlaps another's beyond what the candidates separate leaves light
@@ -70,9 +71,10 @@ CHORD_TOLERANCE_RADII = 0.5
 noise, a touching neighbour's glow, or a saturated sphere, whose half-level circle is wider than R)."""
 HELD_STEPS = 4
 """Further Gauss–Newton steps for the spheres whose start went back to its candidate (:func:`keep_apart`)."""
-COARSE_STRIDE = 3
+COARSE_STRIDE = 5
 """Every Gauss–Newton step but the last uses every this-many-th row of the annulus: it need only bring the centre,
-peak and plate level close."""
+peak and plate level close (at 5 rather than 3 the paper window at φ = 0.72 gave 0.873 / 0.875 × the CRLB against
+0.868 / 0.872, 9 % faster)."""
 SIZE_RANGE = (1.0 / 1.1**2, 1.0 / 0.9**2)
 """Bounds of q = (R / R_sphere)²: apparent radii within ±10 % of R."""
 MISFIT_FACTOR = 2.0
@@ -302,38 +304,51 @@ def _solve(m, v, lower, x, column):  # pragma: no cover - compiled
 
 @numba.njit(nogil=True, cache=True)
 def neighbours(xs, ys, reach):  # pragma: no cover - compiled
-    """For each centre, the others within ``reach`` (a cell list), as (start, index) in CSR form."""
+    """For each centre, the others within ``reach`` (a cell list), as (start, index) in CSR form. The lists are
+    counted first and then filled, so that the output is allocated once (an array grown inside the loop made it
+    three times slower)."""
     count = xs.shape[0]
     x0 = xs.min()
     y0 = ys.min()
     columns = int((xs.max() - x0) / reach) + 1
     rows = int((ys.max() - y0) / reach) + 1
+    cell_row = np.empty(count, dtype=np.int64)
+    cell_column = np.empty(count, dtype=np.int64)
     cell = np.empty(count, dtype=np.int64)
     for m in range(count):
-        cell[m] = int((ys[m] - y0) / reach) * columns + int((xs[m] - x0) / reach)
+        cell_row[m] = int((ys[m] - y0) / reach)
+        cell_column[m] = int((xs[m] - x0) / reach)
+        cell[m] = cell_row[m] * columns + cell_column[m]
     order = np.argsort(cell, kind="mergesort")
-    first = np.searchsorted(cell[order], np.arange(rows * columns + 1))
+    first = np.zeros(rows * columns + 1, dtype=np.int64)
+    for m in range(count):
+        first[cell[m] + 1] += 1
+    for k in range(rows * columns):
+        first[k + 1] += first[k]
+    sorted_x = xs[order]
+    sorted_y = ys[order]
     reach2 = reach * reach
     starts = np.zeros(count + 1, dtype=np.int64)
-    found = np.empty(count * 16, dtype=np.int64)
-    total = 0
-    for m in range(count):
-        row = cell[m] // columns
-        column = cell[m] % columns
-        for r in range(max(row - 1, 0), min(row + 2, rows)):
-            for c in range(max(column - 1, 0), min(column + 2, columns)):
-                k = r * columns + c
-                for i in range(first[k], first[k + 1]):
-                    other = order[i]
-                    if other != m and (xs[other] - xs[m]) ** 2 + (ys[other] - ys[m]) ** 2 < reach2:
-                        if total == found.shape[0]:
-                            grown = np.empty(2 * total, dtype=np.int64)
-                            grown[:total] = found
-                            found = grown
-                        found[total] = other
+    found = np.empty(0, dtype=np.int64)
+    for fill in range(2):
+        if fill:
+            found = np.empty(starts[count], dtype=np.int64)
+        for m in range(count):
+            total = starts[m] if fill else 0
+            # The cells of one row of the 3 × 3 block around the centre's are contiguous in the sorted order.
+            for r in range(max(cell_row[m] - 1, 0), min(cell_row[m] + 2, rows)):
+                lo = first[r * columns + max(cell_column[m] - 1, 0)]
+                hi = first[r * columns + min(cell_column[m] + 2, columns)]
+                for i in range(lo, hi):
+                    ex = sorted_x[i] - xs[m]
+                    ey = sorted_y[i] - ys[m]
+                    if ex * ex + ey * ey < reach2 and order[i] != m:
+                        if fill:
+                            found[total] = order[i]
                         total += 1
-        starts[m + 1] = total
-    return starts, found[:total]
+            if not fill:
+                starts[m + 1] = starts[m] + total
+    return starts, found
 
 
 @numba.njit(nogil=True, cache=True, fastmath=True)
@@ -494,17 +509,20 @@ def bottom_first(starts, near, sizes):  # pragma: no cover - compiled
 
 
 @numba.njit(nogil=True, cache=True)
-def _gather(image, plate_map, m, xs, ys, sizes, amps, starts, near, radius, half_width, transparency, stride, buffers):
+def _gather(
+    image, plate_map, m, xs, ys, sizes, amps, starts, near, radius, half_width, transparency, stride, clip, buffers
+):
     # pragma: no cover - compiled
     """Copy sphere ``m``'s annulus |r − R_m| ≤ ``half_width`` (R_m = R/√q its apparent radius; every ``stride``-th
-    row) into ``buffers``, with its neighbours (centres, size parameters q and peaks ``amps``) composited over the
-    rows each can reach, in the order of ``near`` (:func:`bottom_first`). A neighbour with a larger image than this
-    sphere's (a smaller q) lies nearer the camera and in front of it: their transmittance T_a and light E, composited
-    over nothing, go to ``cover`` and ``glow``. The others lie behind it (all of them, in the plane): the plate's
-    relative brightness from ``plate_map`` (1 where the map is 1 × 1) seen through them, P, goes to ``seen`` and their
-    light E_b to ``behind`` — the pixel is E + T_a [A α + (B P + E_b)(1 − α)] with this sphere's opacity α. Returns
-    the number of pixels and whether any neighbour lies in front (if none, ``cover`` and ``glow`` are left unset:
-    T_a = 1 and E = 0)."""
+    row; no pixel at or above ``clip``, the sensor's saturation, whose true value is unknown) into ``buffers``, with
+    its neighbours (centres, size parameters q and peaks ``amps``) composited over the rows each can reach, in the
+    order of ``near`` (:func:`bottom_first`). A neighbour with a larger image than this sphere's (a smaller q) lies
+    nearer the camera and in front of it: their transmittance T_a and light E, composited over nothing, go to
+    ``cover`` and ``glow``. The others lie behind it (all of them, in the plane): the plate's relative brightness from
+    ``plate_map`` (1 where the map is 1 × 1) seen through them, P, goes to ``seen`` and their light E_b to
+    ``behind`` — the pixel is E + T_a [A α + (B P + E_b)(1 − α)] with this sphere's opacity α. Returns the number of
+    pixels and whether any neighbour lies in front (if none, ``cover`` and ``glow`` are left unset: T_a = 1 and
+    E = 0)."""
     dx, dy, value, cover, glow, seen, behind, row_y, row_first = buffers
     textured = plate_map.shape[0] == image.shape[0] and plate_map.shape[1] == image.shape[1]
     height, width = image.shape
@@ -538,6 +556,8 @@ def _gather(image, plate_map, m, xs, ys, sizes, amps, starts, near, radius, half
             first = x0 if segment == 0 else max(c1 + 1, x0)
             last = min(c0 - 1, x1) if segment == 0 else x1
             for x in range(first, last + 1):
+                if image[y, x] >= clip:
+                    continue
                 dx[pixels] = x - cx
                 dy[pixels] = yy
                 value[pixels] = image[y, x]
@@ -600,7 +620,23 @@ def _gather(image, plate_map, m, xs, ys, sizes, amps, starts, near, radius, half
 
 @numba.njit(nogil=True, cache=True)
 def fit_edges(
-    image, plate_map, xs, ys, peaks_, plates, sizes, fit_size, transparency, slope, radius, steps, active, ep, noise
+    image,
+    plate_map,
+    xs,
+    ys,
+    peaks_,
+    plates,
+    sizes,
+    fit_size,
+    transparency,
+    slope,
+    radius,
+    steps,
+    last_stride,
+    clip,
+    active,
+    ep,
+    noise,
 ):  # pragma: no cover - compiled
     """``steps`` block-Jacobi Gauss–Newton steps of every sphere's (x, y, A, B) on its edge annulus, in place;
     ``ep`` gets each centre's standard error (inf where the normal equations are singular), ``noise`` the RMS
@@ -630,8 +666,8 @@ def fit_edges(
     column = np.zeros(unknowns)
     moved = np.full(count, np.inf)  # each centre's last step, px
     for step_index in range(steps):
-        # All steps but the last use every third row: they need only bring the centres close.
-        stride = COARSE_STRIDE if step_index < steps - 1 else 1
+        # All steps but the last use every COARSE_STRIDE-th row: they need only bring the centres close.
+        stride = COARSE_STRIDE if step_index < steps - 1 else last_stride
         largest = radius / math.sqrt(sizes.min())  # the largest apparent radius
         starts, near = neighbours(xs, ys, 2.0 * largest + FIT_HALF_WIDTH_PX + TRANSMITTANCE_REACH_PX[1])
         if fit_size:
@@ -659,6 +695,7 @@ def fit_edges(
                 FINE_HALF_WIDTH_PX if step_index == steps - 1 and moved[m] < FINE_AFTER_STEP_PX else FIT_HALF_WIDTH_PX,
                 transparency,
                 stride,
+                clip,
                 buffers,
             )
             if pixels <= 10:
@@ -906,7 +943,8 @@ def _converged(x, y, peak, plates, ep, start_x, start_y, radius):  # pragma: no 
 
 
 @numba.njit(nogil=True, cache=True)
-def overlap_starts(image, plate_map, x, y, peak, plates, sizes, noise, keep, radius, transparency):  # pragma: no cover
+def overlap_starts(image, plate_map, x, y, peak, plates, sizes, noise, keep, radius, transparency, clip):
+    # pragma: no cover - compiled
     """Starts for spheres hidden in another's blob (overlapping projections, which give one candidate).
 
     A fit whose annulus residual is large (:data:`MISFIT_FACTOR`, :data:`MISFIT_CONTRAST`) has unmodelled light:
@@ -937,7 +975,21 @@ def overlap_starts(image, plate_map, x, y, peak, plates, sizes, noise, keep, rad
             bottom_first(starts, near, sizes)
             have_neighbours = True
         pixels, in_front = _gather(
-            image, plate_map, m, x, y, sizes, peak, starts, near, radius, FIT_HALF_WIDTH_PX, transparency, 1, buffers
+            image,
+            plate_map,
+            m,
+            x,
+            y,
+            sizes,
+            peak,
+            starts,
+            near,
+            radius,
+            FIT_HALF_WIDTH_PX,
+            transparency,
+            1,
+            clip,
+            buffers,
         )
         sx = sy = 0.0
         count = 0
@@ -1099,7 +1151,23 @@ def _reached(x, y, chosen, radius):  # pragma: no cover - compiled
 
 @numba.njit(nogil=True, cache=True)
 def refine(
-    image, small, level, factor, plate_map, xs, ys, plate, top, radius, transparency, slope, steps, fit_size, area
+    image,
+    small,
+    level,
+    factor,
+    plate_map,
+    xs,
+    ys,
+    plate,
+    top,
+    radius,
+    transparency,
+    slope,
+    steps,
+    last_stride,
+    fit_size,
+    area,
+    clip,
 ):
     # pragma: no cover - compiled
     """From candidate centres to the table of one frame: chord starts, caps at the frame's edge, the edge fit, the
@@ -1129,7 +1197,23 @@ def refine(
     sizes = np.ones(count)
     everyone = np.ones(count, dtype=np.bool_)
     fit_edges(
-        image, plate_map, x, y, peak, plates, sizes, fit_size, transparency, slope, radius, steps, everyone, ep, noise
+        image,
+        plate_map,
+        x,
+        y,
+        peak,
+        plates,
+        sizes,
+        fit_size,
+        transparency,
+        slope,
+        radius,
+        steps,
+        last_stride,
+        clip,
+        everyone,
+        ep,
+        noise,
     )
     if held.any():
         # Those starts may lie a few pixels off, and steps are clipped to 1 px.
@@ -1147,6 +1231,8 @@ def refine(
             slope,
             radius,
             HELD_STEPS,
+            last_stride,
+            clip,
             slow,
             ep,
             noise,
@@ -1177,6 +1263,8 @@ def refine(
             slope,
             radius,
             steps + HELD_STEPS,
+            last_stride,
+            clip,
             _reached(x, y, retry, radius),
             ep,
             noise,
@@ -1187,7 +1275,9 @@ def refine(
     x, y, start_x, start_y = x[kept], y[kept], start_x[kept], start_y[kept]
     peak, plates, sizes, ep, noise, keep = peak[kept], plates[kept], sizes[kept], ep[kept], noise[kept], keep[kept]
     count = kept.shape[0]
-    hidden_x, hidden_y = overlap_starts(image, plate_map, x, y, peak, plates, sizes, noise, keep, radius, transparency)
+    hidden_x, hidden_y = overlap_starts(
+        image, plate_map, x, y, peak, plates, sizes, noise, keep, radius, transparency, clip
+    )
     chord_starts(image, hidden_x, hidden_y, half, radius, 2)
     uncovered_x, uncovered_y = uncovered_starts(small, level, factor, x, y, keep, hidden_x, hidden_y, radius)
     hidden_x = np.concatenate((hidden_x, uncovered_x))
@@ -1222,6 +1312,8 @@ def refine(
             slope,
             radius,
             steps + HELD_STEPS,
+            last_stride,
+            clip,
             near,
             ep,
             noise,
@@ -1277,7 +1369,11 @@ class EdgeFitLocator:
     separation_diameters, threshold
         Candidate search: closest allowed pair / D, fraction of the way from plate to sphere level.
     steps
-        Gauss–Newton steps (the accuracy knob; 2 reach ≈ 0.8 × the Cramér–Rao bound on the paper window).
+        Gauss–Newton steps (2 reach ≈ 0.8 × the Cramér–Rao bound on the paper window with ``last_stride`` 1).
+    last_stride
+        The last step fits every this-many-th row of its annulus, the accuracy knob. On the paper window (D given)
+        every second row gives 1.22 / 1.24 × the CRLB at φ = 0.72 and 1.33 / 1.33 at 0.80; every row 0.87 / 0.88 and
+        0.98 / 0.97, for a fifth of the rate.
     fit_size
         Fit each sphere's apparent radius too (for layers whose spheres move out of the focal plane).
     plate_map
@@ -1292,6 +1388,7 @@ class EdgeFitLocator:
         separation_diameters: float,
         threshold: float,
         steps: int,
+        last_stride: int,
         fit_size: bool,
         plate_map: np.ndarray | None = None,
     ) -> None:
@@ -1304,6 +1401,7 @@ class EdgeFitLocator:
         self.kernel = separation_kernel(max(1, round(0.5 * self.separation)))
         self.threshold = threshold
         self.steps = steps
+        self.last_stride = last_stride
         self.fit_size = fit_size
         self.transparency, self.slope = opacity_tables(self.radius, edge_width_px)
         # ∫ I 2πr dr = π R² + π³ w² / 12 (Sommerfeld's expansion of the tanh edge).
@@ -1345,8 +1443,10 @@ class EdgeFitLocator:
             self.transparency,
             self.slope,
             self.steps,
+            self.last_stride,
             self.fit_size,
             self.area,
+            float(np.iinfo(frame.dtype).max) if frame.dtype.kind in "ui" else np.inf,
         )
 
 

@@ -60,6 +60,21 @@ def test_fitting_each_size_places_an_overlapping_pair_at_different_heights():
     assert errors[True] < 0.01 and errors[False] > 3.0 * errors[True], errors
 
 
+def test_saturated_pixels_are_left_out_of_the_fit():
+    # A sphere whose whole disk is clipped at 255: fitting the clipped pixels as if they were the model's biased the
+    # centre by up to 0.02 px (0.06 with every second row in the last step), by the centre's phase; without them the
+    # fit is within 0.001 px at every phase.
+    d = small_scene().diameter_px
+    for stride in (1, 2):
+        locator = make_locator(config(method="fast", diameter_px=d, fast_last_stride=stride))
+        for y in np.linspace(150.0, 151.0, 6):
+            image = _render(_pairs([200.3], [y]), "optics.particle_e=6000")
+            assert (image == 255).sum() > 500
+            table = locator.locate(image)
+            assert len(table) == 1
+            assert abs(table.x[0] - 200.3) < 1e-3 and abs(table.y[0] - y) < 1e-3, (stride, y, table)
+
+
 def test_light_no_kept_fit_explains_becomes_a_start():
     # Three spheres; the fits kept account for two of them. One start appears, on the third, and none elsewhere;
     # with the third overlapping a kept sphere at 0.85 D, the start lies on its visible crescent.

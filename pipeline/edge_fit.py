@@ -30,7 +30,7 @@ pixels instead of the whole frame, and all the work is in compiled loops over th
    Each Gauss–Newton step gathers every sphere's annulus with its neighbours at their centres, sizes and peaks before
    the step (block Jacobi), then solves the normal equations of its centre, its peak A and its local plate level B
    (which absorbs slow illumination gradients) — and, with ``fit_size``, of its apparent radius, about which its
-   annulus is then taken. Steps are clipped to 1 px; all but the last use every :data:`COARSE_STRIDE`-th row, and
+   annulus is then taken. Steps are clipped to 1 px; all but the last use about :data:`COARSE_ROWS` rows, and
    the last every ``last_stride``-th (the accuracy knob) and narrows the annulus to :data:`FINE_HALF_WIDTH_PX`
    about a centre that is already close. A fit that
    failed from its chord start (in a cluster of overlapping projections a chord may cross other spheres' edges)
@@ -71,10 +71,11 @@ CHORD_TOLERANCE_RADII = 0.5
 noise, a touching neighbour's glow, or a saturated sphere, whose half-level circle is wider than R)."""
 HELD_STEPS = 4
 """Further Gauss–Newton steps for the spheres whose start went back to its candidate (:func:`keep_apart`)."""
-COARSE_STRIDE = 5
-"""Every Gauss–Newton step but the last uses every this-many-th row of the annulus: it need only bring the centre,
-peak and plate level close (at 5 rather than 3 the paper window at φ = 0.72 gave 0.873 / 0.875 × the CRLB against
-0.868 / 0.872, 9 % faster)."""
+COARSE_ROWS = 9
+"""Every Gauss–Newton step but the last uses about this many rows of the annulus, evenly spaced (every fifth for
+D = 40.65 px, every second for 14 px): it need only bring the centre, peak and plate level close (every fifth row
+rather than every third gave 0.873 / 0.875 × the CRLB on the paper window at φ = 0.72 against 0.868 / 0.872, 9 %
+faster; on the 14-px spheres of the wide view every fifth gave 1.43 against 1.31)."""
 SIZE_RANGE = (1.0 / 1.1**2, 1.0 / 0.9**2)
 """Bounds of q = (R / R_sphere)²: apparent radii within ±10 % of R."""
 MISFIT_FACTOR = 2.0
@@ -665,9 +666,10 @@ def fit_edges(
     step = np.zeros(unknowns)
     column = np.zeros(unknowns)
     moved = np.full(count, np.inf)  # each centre's last step, px
+    coarse = max(1, round(2.0 * (radius + FIT_HALF_WIDTH_PX) / COARSE_ROWS))
     for step_index in range(steps):
-        # All steps but the last use every COARSE_STRIDE-th row: they need only bring the centres close.
-        stride = COARSE_STRIDE if step_index < steps - 1 else last_stride
+        # All steps but the last use about COARSE_ROWS rows: they need only bring the centres close.
+        stride = coarse if step_index < steps - 1 else last_stride
         largest = radius / math.sqrt(sizes.min())  # the largest apparent radius
         starts, near = neighbours(xs, ys, 2.0 * largest + FIT_HALF_WIDTH_PX + TRANSMITTANCE_REACH_PX[1])
         if fit_size:

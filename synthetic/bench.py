@@ -570,8 +570,8 @@ def bench_detect(repeats: int, frames: int) -> str:
             with open_movie(path, Selection(stop=1)) as movie:
                 first = next(iter(movie))[1]
 
-            def locator(method: str, diameter: float = diameter, first: np.ndarray = first) -> Any:
-                config = {**defaults, "diameter_px": diameter, "method": method}
+            def locator(method: str, diameter: float = diameter, first: np.ndarray = first, **changes: Any) -> Any:
+                config = {**defaults, "diameter_px": diameter, "method": method, **changes}
                 return make_locator(build(DetectConfig, config, source="detect.toml"), first).locate_array
 
             # The fast default's method for this look, as grainpipe detect picks it on the first frame.
@@ -586,6 +586,13 @@ def bench_detect(repeats: int, frames: int) -> str:
             }
             if chosen != "fast":
                 methods[f"grainpipe fast (disk fit), {cores} threads"] = (locator("fast"), cores, frames)
+            else:
+                # What the last step's every row costs: the same fit on every second row of it.
+                methods[f"grainpipe fast, last step on every 2nd row, {cores} threads"] = (
+                    locator("fast", fast_last_stride=2),
+                    cores,
+                    frames,
+                )
             methods |= {
                 f"grainpipe accurate, {cores} threads": (locator("accurate"), cores, few),
                 f"grainpipe centroid, {cores} threads": (locator("centroid"), cores, few),

@@ -311,6 +311,11 @@ OUTLINE_GUARD_PX = 4.0
 """The outline's profile takes only pixels this much nearer to the sphere than to any other: beyond R, the edge of a
 neighbour in contact would otherwise brighten (or darken) the profile and move the outline out by 0.3 px."""
 OUTLINE_ROUNDS = 2
+OUTLINE_MAX_SPACINGS = 1.25
+"""An outline wider than this many spacings is not the spheres' (projections overlap down to 0.8 D, so D is at most
+1.25 times their spacing): where the centres miss spheres (dim ones in a vignetted corner), their light joins their
+neighbours' cells and shows an edge further out — 60–64 px on the paper window under uneven light, at a spacing of
+45.8 px."""
 
 
 def spacing_px(frame: np.ndarray) -> float | None:
@@ -369,7 +374,8 @@ def estimate_outline_diameter(frame: np.ndarray, separation_diameters: float, th
     """D in px from the outline of the spheres' mean image, for looks other than a bright disk: a first D from
     their spacing (:func:`spacing_px` / :data:`SPACING_TO_DIAMETER`), then :data:`OUTLINE_ROUNDS` times the
     radial-symmetry centres for that D (:class:`pipeline.symmetry.SymmetryLocator`), their profile out to 0.75 ×
-    the spacing, and D = 2 × its :func:`outline_radius`. None where the frame shows no spacing or no outline."""
+    the spacing, and D = 2 × its :func:`outline_radius`. None where the frame shows no spacing or no outline, or one
+    wider than :data:`OUTLINE_MAX_SPACINGS` spacings."""
     spacing = spacing_px(frame)
     if spacing is None:
         return None
@@ -392,7 +398,7 @@ def estimate_outline_diameter(frame: np.ndarray, separation_diameters: float, th
             return None
         profile = _profile_about(image, x.copy(), y.copy(), reach, OUTLINE_MIN_PIXELS, clear, OUTLINE_GUARD_PX)
         radius = outline_radius(profile) if profile is not None else None
-        if radius is None:
+        if radius is None or 2.0 * radius > OUTLINE_MAX_SPACINGS * spacing:
             return None
         diameter = 2.0 * radius
     return diameter

@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 
 from pipeline.cli import main
 from pipeline.config import build, read_toml
-from pipeline.detect import COLUMNS, DetectConfig, estimate_diameter, make_locator
+from pipeline.detect import COLUMNS, DetectConfig, estimate_diameter, estimated_diameter, make_locator
 from pipeline.store import open_run
 from synthetic.render import Camera, FrameInput, frame_inputs
 from synthetic.simulate import simulate
@@ -254,6 +254,17 @@ def test_the_diameter_is_estimated_from_a_frame_within_half_a_percent(rendered):
     assert abs(estimate / scene.diameter_px - 1.0) < 0.005, (estimate, scene.diameter_px)
     with pytest.raises(ValueError, match="uniform"):
         estimate_diameter(np.full((64, 64), 9, dtype=np.uint8), config())
+
+
+def test_uneven_light_does_not_pass_for_a_wider_outline():
+    # Under vignetting the centres behind the outline estimate missed the dim spheres, whose light then showed an
+    # edge 32 px from their neighbours' centres: D came out 63.8 px. An outline wider than 1.25 spacings is refused
+    # and the bright-disk fit is kept.
+    scene = small_scene("particles.phi=0.72", "run.frames=1", "effects.illumination=true")
+    camera = Camera(scene)
+    _, inputs = frame_inputs(simulate(scene).truth, scene)
+    diameter, how = estimated_diameter(camera.digitize(camera.expected(inputs[0]), 0), config())
+    assert how == "the bright-disk fit" and abs(diameter / scene.diameter_px - 1.0) < 0.005, (diameter, how)
 
 
 def test_detect_estimates_d_when_the_movie_does_not_say_it(movie, tmp_path, capsys):

@@ -418,7 +418,7 @@ def estimated_diameter(frame: np.ndarray, config: DetectConfig) -> tuple[float, 
     """D in px for a movie whose D is not known, and how it was found: the bright-disk fit
     (:func:`estimate_diameter`), unless the outline of the spheres' mean image
     (:func:`pipeline.profile_fit.estimate_outline_diameter`) differs from it by more than
-    :data:`OUTLINE_DISAGREEMENT` — the specular look, whose highlight the disk fit takes for a 5.4–6.0-px disk. On
+    :data:`OUTLINE_DISAGREEMENT` — the specular look, whose highlight the disk fit takes for a 6.0–6.8-px disk. On
     the paper window (D = 40.65 px, φ = 0.5–0.8) the outline gives 40.66–40.70 px on the disk look and 40.67–40.68
     on the specular one.
 
@@ -446,8 +446,9 @@ def unexplained_ratio(frame: np.ndarray, config: DetectConfig) -> float:
     ``config.diameter_px``) over the frame's pixel noise variance σ², σ from the median absolute deviation of the
     differences of neighbouring pixels along rows (σ² = (1.4826 MAD)² / 2; the edges are too few to move it).
 
-    Measured on rendered frames: 1.1–1.8 for bright disks in the focal plane (with uneven light or a textured plate
-    too), 10 for spheres moving out of the plane, 12.5 for gaussian spots, 24 for specular spheres (D estimated)."""
+    Measured on rendered frames: 0.5–1.3 for bright disks in the focal plane (with uneven light or a textured plate
+    too), 8.9 for spheres moving out of the plane, 82 for gaussian spots (D given), 25 for specular spheres (D
+    estimated by the disk fit alone)."""
     image = np.ascontiguousarray(frame, dtype=np.float32)
     steps = np.diff(image, axis=1)
     mad = float(np.median(np.abs(steps - np.median(steps))))

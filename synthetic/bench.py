@@ -546,7 +546,8 @@ def bench_detect(repeats: int, frames: int) -> str:
     on one thread per core (and on one thread, for the ratio per core), trackpy on one. The accurate, centroid and
     radial-symmetry methods are timed on an eighth of the frames (at least 2): they are tens of times slower. The
     paper window is measured with the default (disk) look and with the specular look, for which the fast default
-    becomes the profile method (:func:`pipeline.detect.method_for_look`).
+    becomes the profile method (:func:`pipeline.detect.method_for_look`). Where the default is the fast method, it is
+    timed with its last step on every second row too (``fast_last_stride``: what that step's every row costs).
     """
     try:
         import trackpy

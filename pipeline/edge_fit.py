@@ -620,25 +620,7 @@ def _gather(
 
 
 @numba.njit(nogil=True, cache=True)
-def fit_edges(
-    image,
-    plate_map,
-    xs,
-    ys,
-    peaks_,
-    plates,
-    sizes,
-    fit_size,
-    transparency,
-    slope,
-    radius,
-    steps,
-    last_stride,
-    clip,
-    active,
-    ep,
-    noise,
-):  # pragma: no cover - compiled
+def fit_edges(image, model, xs, ys, peaks_, plates, sizes, steps, active, ep, noise):  # pragma: no cover - compiled
     """``steps`` block-Jacobi Gauss–Newton steps of every sphere's (x, y, A, B) on its edge annulus, in place;
     ``ep`` gets each centre's standard error (inf where the normal equations are singular), ``noise`` the RMS
     residual of its annulus. With ``fit_size``, also q = (R / R_sphere)² (``sizes``), so that each sphere's
@@ -648,8 +630,10 @@ def fit_edges(
     ``transparency`` and ``slope`` tabulate 1 − α and α′/r in r² (:func:`opacity_tables`); each step gathers every
     sphere's annulus with its neighbours at their positions before the step (:func:`_gather`). ``plate_map`` is the
     plate's relative brightness per pixel (:func:`pipeline.detect.estimate_plate`), or a 1 × 1 array for an even
-    plate; each sphere's B then scales it.
+    plate; each sphere's B then scales it. ``model`` holds what the frame's spheres share: (``plate_map``,
+    ``fit_size``, ``transparency``, ``slope``, R, the last step's row stride, ``clip`` the saturation level).
     """
+    plate_map, fit_size, transparency, slope, radius, last_stride, clip = model
     count = xs.shape[0]
     scale = 1.0 / TABLE_STEP_PX2
     buffers = _buffers(radius)
@@ -1181,6 +1165,7 @@ def refine(
     it moved more than R/2 from its start; of two fits closer than R (two starts on one sphere), the one with the
     larger ``ep`` is dropped."""
     half = 0.5 * (plate + top)
+    model = (plate_map, fit_size, transparency, slope, radius, last_stride, clip)
     candidate_x, candidate_y = xs.copy(), ys.copy()
     chord_starts(image, xs, ys, half, radius, 2)
     held = keep_apart(xs, ys, candidate_x, candidate_y, radius)
@@ -1198,47 +1183,11 @@ def refine(
     noise = np.full(count, np.inf)
     sizes = np.ones(count)
     everyone = np.ones(count, dtype=np.bool_)
-    fit_edges(
-        image,
-        plate_map,
-        x,
-        y,
-        peak,
-        plates,
-        sizes,
-        fit_size,
-        transparency,
-        slope,
-        radius,
-        steps,
-        last_stride,
-        clip,
-        everyone,
-        ep,
-        noise,
-    )
+    fit_edges(image, model, x, y, peak, plates, sizes, steps, everyone, ep, noise)
     if held.any():
         # Those starts may lie a few pixels off, and steps are clipped to 1 px.
         slow = np.concatenate((held, np.zeros(cap_x.shape[0], dtype=np.bool_)))
-        fit_edges(
-            image,
-            plate_map,
-            x,
-            y,
-            peak,
-            plates,
-            sizes,
-            fit_size,
-            transparency,
-            slope,
-            radius,
-            HELD_STEPS,
-            last_stride,
-            clip,
-            slow,
-            ep,
-            noise,
-        )
+        fit_edges(image, model, x, y, peak, plates, sizes, HELD_STEPS, slow, ep, noise)
     keep = _converged(x, y, peak, plates, ep, start_x, start_y, radius)
     # In a cluster of overlapping projections the chords may cross other spheres' edges and start a fit on no
     # sphere: such a fit that failed starts again from its candidate, with the spheres around it.
@@ -1252,25 +1201,7 @@ def refine(
             plates[m] = plate
             sizes[m] = 1.0
     if retry.any():
-        fit_edges(
-            image,
-            plate_map,
-            x,
-            y,
-            peak,
-            plates,
-            sizes,
-            fit_size,
-            transparency,
-            slope,
-            radius,
-            steps + HELD_STEPS,
-            last_stride,
-            clip,
-            _reached(x, y, retry, radius),
-            ep,
-            noise,
-        )
+        fit_edges(image, model, x, y, peak, plates, sizes, steps + HELD_STEPS, _reached(x, y, retry, radius), ep, noise)
         keep = _converged(x, y, peak, plates, ep, start_x, start_y, radius)
     # Only the fits kept serve as neighbours from here on (so all of them are kept, until the hidden spheres join).
     kept = np.flatnonzero(keep)
@@ -1301,25 +1232,7 @@ def refine(
         # Refit the hidden spheres and those whose annulus they reach; the others are settled.
         new = np.concatenate((np.zeros(count, dtype=np.bool_), np.ones(extra, dtype=np.bool_)))
         near = _reached(x, y, new, radius)
-        fit_edges(
-            image,
-            plate_map,
-            x,
-            y,
-            peak,
-            plates,
-            sizes,
-            fit_size,
-            transparency,
-            slope,
-            radius,
-            steps + HELD_STEPS,
-            last_stride,
-            clip,
-            near,
-            ep,
-            noise,
-        )
+        fit_edges(image, model, x, y, peak, plates, sizes, steps + HELD_STEPS, near, ep, noise)
         keep = _converged(x, y, peak, plates, ep, start_x, start_y, radius)
         # A hidden sphere must fit about as well as the frame's others (its ep is larger, part of its edge being
         # hidden); a start sent into a gap by light from elsewhere (a cap at the frame's edge, say) does not.

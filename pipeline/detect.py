@@ -68,7 +68,7 @@ MISSING_GAIN = 0.02
 """A start for a sphere the model lacks must remove at least this fraction of the squared residual a whole sphere
 on the plate would (:meth:`JointFitLocator.missing`): a cap whose centre lies 0.9 R beyond the frame's edge shows
 about that much. Caps left out pull their neighbours' fits and so the estimate of D: at 0.1 it came out 0.05 px
-low on the paper window at φ = 0.72 and 0.11 px low at 0.80 (D = 40.65 px), at 0.02 within 0.01 and 0.05."""
+low on the paper window at φ = 0.72 and 0.11 px low at 0.80 (D = 40.65 px), at 0.02 within 0.01 and 0.04."""
 
 
 @dataclass(frozen=True)
@@ -79,8 +79,8 @@ class DetectConfig:
     last three use only D, ``separation_diameters`` and ``threshold``, the profile method ``edge_width_px`` too, to
     keep its fit 2w inside the outline). ``diameter_px`` and ``edge_width_px`` describe the ideal particle fitted,
     [1 − tanh((r − D/2)/w)]/2 (``diameter_px`` 0: estimate D from the movie, :func:`estimated_diameter`). The fast
-    method takes ``fast_steps`` Gauss–Newton steps, the last on every ``fast_last_stride``-th row (2: real time on
-    the paper window, 1: 1.4 times more accurate), fitting each sphere's apparent size too with ``fit_size``
+    method takes ``fast_steps`` Gauss–Newton steps, the last on every ``fast_last_stride``-th row (1; 2 is 10–25 %
+    faster on frames in memory at 1.4 times the error), fitting each sphere's apparent size too with ``fit_size``
     (out-of-plane movies); the accurate one steps until no centre moves by more than ``tolerance_px``, or for at most
     ``iterations`` steps (the dense layer at φ = 0.80 needs about 20). With ``flat_field``, frames are divided by the
     illumination estimated from the first one (:func:`estimate_illumination`); with ``plate_map``, the fast method

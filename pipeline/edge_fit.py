@@ -1287,8 +1287,8 @@ class EdgeFitLocator:
         Gauss–Newton steps (2 reach ≈ 0.8 × the Cramér–Rao bound on the paper window with ``last_stride`` 1).
     last_stride
         The last step fits every this-many-th row of its annulus, the accuracy knob. On the paper window (D given)
-        every second row gives 1.22 / 1.24 × the CRLB at φ = 0.72 and 1.33 / 1.33 at 0.80; every row 0.87 / 0.88 and
-        0.98 / 0.97, for a fifth of the rate.
+        every second row gives 1.22 / 1.24 × the CRLB at φ = 0.72 and 1.33 / 1.33 at 0.80, every row 0.87 / 0.88 and
+        0.98 / 0.97; every second row is 10–25 % faster on frames in memory.
     fit_size
         Fit each sphere's apparent radius too (for layers whose spheres move out of the focal plane).
     plate_map

@@ -730,12 +730,12 @@ def fit_edges(image, model, xs, ys, peaks_, plates, sizes, steps, active, ep, no
             ep[m] = noise[m] * math.sqrt(0.5 * (inverse_xx + inverse_yy))
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, fastmath=True)
 def moments(image, xs, ys, plates, radius):  # pragma: no cover - compiled
     """Radius of gyration and eccentricity of the plate-subtracted brightness (clipped at 0) within ``radius``,
     from every other row and column: descriptive columns, which a quarter of the pixels gives closely enough (on the
     paper window at φ = 0.72, the size within 0.5 % of all pixels' and the eccentricity, about 0.004 for these round
-    images, within 0.003)."""
+    images, within 0.003). Each row is taken between its ends on the circle, so that no pixel is tested."""
     height, width = image.shape
     count = xs.shape[0]
     size = np.full(count, np.nan)
@@ -743,17 +743,24 @@ def moments(image, xs, ys, plates, radius):  # pragma: no cover - compiled
     r2 = radius * radius
     for m in range(count):
         total = mxx = myy = mxy = 0.0
+        left = max(0, math.ceil(xs[m] - radius))  # the columns taken are left, left + 2, …
         for y in range(max(0, math.ceil(ys[m] - radius)), min(height - 1, math.floor(ys[m] + radius)) + 1, 2):
             dy = y - ys[m]
-            for x in range(max(0, math.ceil(xs[m] - radius)), min(width - 1, math.floor(xs[m] + radius)) + 1, 2):
+            half = math.sqrt(max(r2 - dy * dy, 0.0))
+            first = max(math.ceil(xs[m] - half), left)
+            first += (first - left) % 2
+            last = min(math.floor(xs[m] + half), width - 1)
+            row_total = row_x = row_xx = 0.0
+            for x in range(first, last + 1, 2):
                 dx = x - xs[m]
-                if dx * dx + dy * dy > r2:
-                    continue
                 w = max(image[y, x] - plates[m], 0.0)
-                total += w
-                mxx += w * dx * dx
-                myy += w * dy * dy
-                mxy += w * dx * dy
+                row_total += w
+                row_x += w * dx
+                row_xx += w * dx * dx
+            total += row_total
+            mxx += row_xx
+            myy += row_total * dy * dy
+            mxy += row_x * dy
         if total > 0.0:
             mxx /= total
             myy /= total
@@ -853,24 +860,44 @@ def percentiles(image: np.ndarray, q: tuple[float, ...]) -> list[float]:
     return out
 
 
+@numba.njit(nogil=True, cache=True)
+def _histogram_levels(image, low, high):  # pragma: no cover - compiled
+    """The ``low`` and ``high`` quantiles (fractions) of an integer image, the lowest values whose cumulative count
+    reaches them, from one pass of counting; (0, 0) for an empty image."""
+    if image.size == 0:
+        return 0.0, 0.0
+    counts = np.zeros(int(image.max()) + 1, dtype=np.int64)
+    for value in image.ravel():
+        counts[value] += 1
+    wanted_low = low * image.size
+    wanted_high = high * image.size
+    found_low = -1
+    total = 0
+    value = 0
+    while total < wanted_high and value < counts.shape[0]:
+        total += counts[value]
+        if found_low < 0 and total >= wanted_low:
+            found_low = value
+        value += 1
+    return float(found_low), float(value - 1)
+
+
 def levels(image: np.ndarray) -> tuple[float, float]:
-    """Plate and sphere levels of a frame: its 5th and 99.5th percentiles (a histogram for integer pixels)."""
+    """Plate and sphere levels of a frame: its 5th and 99.5th percentiles (from a histogram for integer pixels)."""
     if image.dtype.kind == "u":
-        counts = np.bincount(image.ravel(), minlength=1)
-        cumulative = np.cumsum(counts)
-        low, high = np.searchsorted(cumulative, [0.05 * image.size, 0.995 * image.size], side="left")
-        return float(low), float(high)
+        return _histogram_levels(image, 0.05, 0.995)
     low, high = percentiles(image, (5.0, 99.5))
     return low, high
 
 
 @numba.njit(nogil=True, cache=True)
-def _block_sums(frame, factor):  # pragma: no cover - compiled
-    """Sums over ``factor`` × ``factor`` blocks (a partial block at the far edges is dropped): each block row's
-    lines added first (a loop the compiler vectorizes), then each line's groups of ``factor``."""
-    rows, columns = frame.shape[0] // factor, frame.shape[1] // factor
-    out = np.empty((rows, columns), dtype=np.float32)
+def _block_means(frame, factor, out, rounded):  # pragma: no cover - compiled
+    """Means over ``factor`` × ``factor`` blocks into ``out`` (a partial block at the far edges is dropped), rounded
+    to the nearest integer if ``rounded``: each block row's lines added first (a loop the compiler vectorizes), then
+    each line's groups of ``factor``."""
+    rows, columns = out.shape
     line = np.empty(columns * factor, dtype=np.float32)
+    inverse = np.float32(1.0 / (factor * factor))
     for r in range(rows):
         line[:] = 0.0
         for k in range(factor):
@@ -881,8 +908,8 @@ def _block_sums(frame, factor):  # pragma: no cover - compiled
             total = np.float32(0.0)
             for j in range(factor):
                 total += line[c * factor + j]
-            out[r, c] = total
-    return out
+            mean = total * inverse
+            out[r, c] = np.rint(mean) if rounded else mean
 
 
 def shrink(frame: np.ndarray, factor: int) -> np.ndarray:
@@ -890,11 +917,10 @@ def shrink(frame: np.ndarray, factor: int) -> np.ndarray:
     back to the frame's integer type (float32 for float frames)."""
     if factor == 1:
         return frame
-    means = _block_sums(frame, factor)
-    means *= np.float32(1.0 / (factor * factor))
-    if frame.dtype.kind in "ui":
-        return np.rint(means, out=means).astype(frame.dtype)
-    return means
+    integer = frame.dtype.kind in "ui"
+    out = np.empty((frame.shape[0] // factor, frame.shape[1] // factor), frame.dtype if integer else np.float32)
+    _block_means(frame, factor, out, integer)
+    return out
 
 
 def separation_kernel(radius_px: int) -> np.ndarray:
@@ -1142,8 +1168,7 @@ def refine(
     level,
     factor,
     plate_map,
-    xs,
-    ys,
+    search,
     plate,
     top,
     radius,
@@ -1156,7 +1181,8 @@ def refine(
     clip,
 ):
     # pragma: no cover - compiled
-    """From candidate centres to the table of one frame: chord starts, caps at the frame's edge, the edge fit, the
+    """From the candidate map to the table of one frame: the candidates (:func:`peaks` of ``search``, the tuple of
+    its arguments but ``factor``), chord starts, caps at the frame's edge, the edge fit, the
     failed fits again from their candidates, a second fit with the spheres found hidden (:func:`overlap_starts`,
     :func:`uncovered_starts` on ``small``, the frame shrunk by ``factor``, above ``level``) if any, and the rows
     (x, y, mass, size, ecc, signal, ep) of the spheres that converged, all finite.
@@ -1164,6 +1190,8 @@ def refine(
     A fit is dropped if it is not finite, its normal equations were singular, its peak is not above its plate, or
     it moved more than R/2 from its start; of two fits closer than R (two starts on one sphere), the one with the
     larger ``ep`` is dropped."""
+    field, dilated, peak_level, separation = search
+    xs, ys = peaks(field, dilated, peak_level, separation, factor)
     half = 0.5 * (plate + top)
     model = (plate_map, fit_size, transparency, slope, radius, last_stride, clip)
     candidate_x, candidate_y = xs.copy(), ys.copy()
@@ -1322,9 +1350,11 @@ class EdgeFitLocator:
         # ∫ I 2πr dr = π R² + π³ w² / 12 (Sommerfeld's expansion of the tanh edge).
         self.area = math.pi * self.radius**2 + math.pi**3 * edge_width_px**2 / 12.0
 
-    def candidates(self, small: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float] | None:
-        """Candidate centres (x, y) of one grey frame, given shrunk by :attr:`factor` (module docstring, step 1), and
-        its plate and sphere levels; None for a uniform frame."""
+    def candidates(self, small: np.ndarray) -> tuple[tuple[np.ndarray, np.ndarray, float, float], float, float] | None:
+        """The candidate search of one grey frame, given shrunk by :attr:`factor` (module docstring, step 1): the
+        arguments of :func:`peaks` but the factor (the distance transform of the pixels above the threshold, its
+        running maximum, the lowest peak, the separation), and the frame's plate and sphere levels; None for a
+        uniform frame. The peaks themselves are taken in :func:`refine`, in the same compiled call as the fit."""
         plate, top = levels(small)
         if not top > plate:
             return None
@@ -1332,16 +1362,19 @@ class EdgeFitLocator:
         inside = (small > level).astype(np.uint8)
         distance = cv2.distanceTransform(inside, cv2.DIST_L2, cv2.DIST_MASK_5)
         dilated = cv2.dilate(distance, self.kernel)
-        xs, ys = peaks(distance, dilated, 0.25 * self.shrunk_radius, self.separation, self.factor)
-        return xs, ys, plate, top
+        return (distance, dilated, 0.25 * self.shrunk_radius, self.separation), plate, top
 
     def locate_array(self, frame: np.ndarray) -> np.ndarray:
-        """Every sphere of one grey frame as rows (x, y, mass, size, ecc, signal, ep); all finite."""
+        """Every sphere of one grey frame as rows (x, y, mass, size, ecc, signal, ep); all finite.
+
+        A frame costs five calls that each release the GIL (shrink, levels, the distance transform, its dilation,
+        and :func:`refine`), so that little of it holds up a second thread: with the peaks taken in their own call
+        and the levels from numpy, two threads located 8–10 % fewer frames per second."""
         small = shrink(frame, self.factor)
         found = self.candidates(small)
         if found is None:
             return np.zeros((0, 7))
-        xs, ys, plate, top = found
+        search, plate, top = found
         if self.plate_map.shape[0] > 1 and self.plate_map.shape != frame.shape:
             raise ValueError(f"a frame of {frame.shape} against a plate map of {self.plate_map.shape}")
         return refine(
@@ -1350,8 +1383,7 @@ class EdgeFitLocator:
             plate + self.threshold * (top - plate),
             self.factor,
             self.plate_map,
-            xs,
-            ys,
+            search,
             plate,
             top,
             self.radius,

@@ -27,13 +27,13 @@ pixels instead of the whole frame, and all the work is in compiled loops over th
    where they overlap. For one sphere with its neighbours held, the pixel is E + T_a [A α + (B P + E_b)(1 − α)]
    (:func:`_gather`): T_a and E the transmittance and light of the neighbours in front, P and E_b the plate seen
    through those behind and their light — for equally bright neighbours in one plane, A − (A − B m) Π (1 − α_n).
-   Each Gauss–Newton step gathers every sphere's annulus with its neighbours at their centres, sizes and peaks before
-   the step (block Jacobi), then solves the normal equations of its centre, its peak A and its local plate level B
-   (which absorbs slow illumination gradients) — and, with ``fit_size``, of its apparent radius, about which its
-   annulus is then taken. Steps are clipped to 1 px; all but the last use about :data:`COARSE_ROWS` rows, and
-   the last every ``last_stride``-th (the accuracy knob) and narrows the annulus to :data:`FINE_HALF_WIDTH_PX`
-   about a centre that is already close. A fit that
-   failed from its chord start (in a cluster of overlapping projections a chord may cross other spheres' edges)
+   Each Gauss–Newton step gathers every sphere's annulus with its neighbours at their centres, sizes and peaks as
+   they stand, those that stepped already in this sweep at their new ones (Gauss–Seidel), then solves the normal
+   equations of its centre, its peak A and its local plate level B (which absorbs slow illumination gradients) —
+   and, with ``fit_size``, of its apparent radius, about which its annulus is then taken. Steps are clipped to 1 px;
+   all but the last use about :data:`COARSE_ROWS` rows, and the last every ``last_stride``-th (the accuracy knob)
+   and narrows the annulus to :data:`FINE_HALF_WIDTH_PX` about a centre that is already close. A fit that failed
+   from its chord start (in a cluster of overlapping projections a chord may cross other spheres' edges)
    starts again from its candidate.
 4. **Hidden spheres.** A sphere whose projection overlaps another's beyond what the candidates separate leaves light
    the fit cannot explain: in the annulus of the sphere that hides it (:func:`overlap_starts`) and in the shrunk
@@ -621,17 +621,22 @@ def _gather(
 
 @numba.njit(nogil=True, cache=True)
 def fit_edges(image, model, xs, ys, peaks_, plates, sizes, steps, active, ep, noise):  # pragma: no cover - compiled
-    """``steps`` block-Jacobi Gauss–Newton steps of every sphere's (x, y, A, B) on its edge annulus, in place;
-    ``ep`` gets each centre's standard error (inf where the normal equations are singular), ``noise`` the RMS
-    residual of its annulus. With ``fit_size``, also q = (R / R_sphere)² (``sizes``), so that each sphere's
-    apparent radius may differ from R (out of the plane, the nearer spheres look larger; within ±10 %). Only the
-    spheres marked ``active`` step; the others stay as they are and serve as neighbours.
+    """``steps`` Gauss–Newton steps of every sphere's (x, y, A, B) on its edge annulus, in place; ``ep`` gets each
+    centre's standard error (inf where the normal equations are singular), ``noise`` the RMS residual of its
+    annulus. With ``fit_size``, also q = (R / R_sphere)² (``sizes``), so that each sphere's apparent radius may
+    differ from R (out of the plane, the nearer spheres look larger; within ±10 %). Only the spheres marked
+    ``active`` step; the others stay as they are and serve as neighbours.
 
-    ``transparency`` and ``slope`` tabulate 1 − α and α′/r in r² (:func:`opacity_tables`); each step gathers every
-    sphere's annulus with its neighbours at their positions before the step (:func:`_gather`). ``plate_map`` is the
-    plate's relative brightness per pixel (:func:`pipeline.detect.estimate_plate`), or a 1 × 1 array for an even
-    plate; each sphere's B then scales it. ``model`` holds what the frame's spheres share: (``plate_map``,
-    ``fit_size``, ``transparency``, ``slope``, R, the last step's row stride, ``clip`` the saturation level).
+    ``transparency`` and ``slope`` tabulate 1 − α and α′/r in r² (:func:`opacity_tables`); each step gathers each
+    sphere's annulus with its neighbours as they stand (:func:`_gather`): those that have stepped already in this
+    sweep at their new centres and peaks (Gauss–Seidel, in the order of the spheres; the neighbours' order in depth
+    is taken at the sweep's start). Against block-Jacobi steps (every neighbour as it stood before the sweep), the
+    default two steps came from 0.99 / 0.97 to 0.92 / 0.92 × the CRLB at φ = 0.80 (paper window, D estimated), from
+    1.93 / 1.91 to 1.72 / 1.72 out of the plane with ``fit_size``, and stayed within 1 % at φ = 0.50–0.72.
+    ``plate_map`` is the plate's relative brightness per pixel (:func:`pipeline.detect.estimate_plate`), or a 1 × 1
+    array for an even plate; each sphere's B then scales it. ``model`` holds what the frame's spheres share:
+    (``plate_map``, ``fit_size``, ``transparency``, ``slope``, R, the last step's row stride, ``clip`` the saturation
+    level).
     """
     plate_map, fit_size, transparency, slope, radius, last_stride, clip = model
     count = xs.shape[0]
@@ -639,10 +644,6 @@ def fit_edges(image, model, xs, ys, peaks_, plates, sizes, steps, active, ep, no
     buffers = _buffers(radius)
     dx, dy, value, cover, glow, seen, behind = buffers[:7]
     sums = np.zeros(21)
-    old_x = np.empty(count)
-    old_y = np.empty(count)
-    old_peaks = np.empty(count)
-    old_sizes = np.empty(count)
     unknowns = 5 if fit_size else 4
     normal = np.zeros((unknowns, unknowns))
     rhs = np.zeros(unknowns)
@@ -658,23 +659,19 @@ def fit_edges(image, model, xs, ys, peaks_, plates, sizes, steps, active, ep, no
         starts, near = neighbours(xs, ys, 2.0 * largest + FIT_HALF_WIDTH_PX + TRANSMITTANCE_REACH_PX[1])
         if fit_size:
             bottom_first(starts, near, sizes)
-        old_x[:] = xs
-        old_y[:] = ys
-        old_peaks[:] = peaks_
-        old_sizes[:] = sizes
         for m in range(count):
             if not active[m]:
                 continue
-            cx = old_x[m]
-            cy = old_y[m]
+            cx = xs[m]
+            cy = ys[m]
             pixels, in_front = _gather(
                 image,
                 plate_map,
                 m,
-                old_x,
-                old_y,
-                old_sizes,
-                old_peaks,
+                xs,
+                ys,
+                sizes,
+                peaks_,
                 starts,
                 near,
                 radius,
@@ -701,7 +698,7 @@ def fit_edges(image, model, xs, ys, peaks_, plates, sizes, steps, active, ep, no
                 pixels,
                 peak,
                 plate,
-                old_sizes[m],
+                sizes[m],
                 transparency,
                 slope,
                 scale,
@@ -725,7 +722,7 @@ def fit_edges(image, model, xs, ys, peaks_, plates, sizes, steps, active, ep, no
             peaks_[m] += step[2]
             plates[m] += step[3]
             if fit_size:
-                sizes[m] = min(max(old_sizes[m] + step[4], SIZE_RANGE[0]), SIZE_RANGE[1])
+                sizes[m] = min(max(sizes[m] + step[4], SIZE_RANGE[0]), SIZE_RANGE[1])
             noise[m] = math.sqrt(sums[20] / (pixels - unknowns))
             ep[m] = noise[m] * math.sqrt(0.5 * (inverse_xx + inverse_yy))
 

@@ -71,11 +71,12 @@ CHORD_TOLERANCE_RADII = 0.5
 noise, a touching neighbour's glow, or a saturated sphere, whose half-level circle is wider than R)."""
 HELD_STEPS = 4
 """Further Gauss–Newton steps for the spheres whose start went back to its candidate (:func:`keep_apart`)."""
-COARSE_ROWS = 9
-"""Every Gauss–Newton step but the last uses about this many rows of the annulus, evenly spaced (every fifth for
-D = 40.65 px, every second for 14 px): it need only bring the centre, peak and plate level close (every fifth row
-rather than every third gave 0.873 / 0.875 × the CRLB on the paper window at φ = 0.72 against 0.868 / 0.872, 9 %
-faster; on the 14-px spheres of the wide view every fifth gave 1.43 against 1.31)."""
+COARSE_ROWS = 6
+"""Every Gauss–Newton step but the last uses about this many rows of the annulus, evenly spaced (every eighth for
+D = 40.65 px, every third for 14 px): it need only bring the centre, peak and plate level close. With the
+Gauss–Seidel sweeps, 6 rows rather than 9 gave 0.87 / 0.87 × the CRLB against 0.86 / 0.87 at φ = 0.72 (paper
+window, D estimated), 0.92 / 0.92 at 0.80 either way, 1.77 / 1.77 against 1.72 / 1.72 out of the plane, 1.00 /
+1.01 against 1.00 / 1.01 on the 14-px spheres of the wide view, and 4 % more frames per second on one thread."""
 SIZE_RANGE = (1.0 / 1.1**2, 1.0 / 0.9**2)
 """Bounds of q = (R / R_sphere)²: apparent radii within ±10 % of R."""
 MISFIT_FACTOR = 2.0

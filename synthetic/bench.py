@@ -543,8 +543,11 @@ def bench_detect(repeats: int, frames: int) -> str:
     """Run the detection benchmarks and return the report as Markdown tables.
 
     Every method decodes the movie with grainpipe's reader; grainpipe's methods run as ``grainpipe detect`` does,
-    on one thread per core (and on one thread, for the ratio per core), trackpy on one. The accurate, centroid and
-    radial-symmetry methods are timed on an eighth of the frames (at least 2): they are tens of times slower. The
+    on one thread per core (and on one thread, for the ratio per core), trackpy on one. The paper window's movies
+    hold ``frames`` frames (840 by default: a second of the camera's, so that opening the file and filling the
+    threads weigh on the rate as they do on a recording, not as on a tenth of a second), the wide view's a tenth of
+    them (at least 2). The accurate, centroid and radial-symmetry methods and trackpy are timed on an eighth of a
+    movie's frames (at least 2): they are tens of times slower, and their rate is per frame. The
     paper window is measured with the default (disk) look and with the specular look, for which the fast default
     becomes the profile method (:func:`pipeline.detect.method_for_look`). Where the default is the fast method, it is
     timed with its last step on every second row too (``fast_last_stride``: what that step's every row costs).
@@ -564,7 +567,8 @@ def bench_detect(repeats: int, frames: int) -> str:
             ("wide view", WIDE_VIEW),
         )
         for label, overrides in movies:
-            scene, truth, path = bench_movie(overrides, frames, Path(folder))
+            length = frames if overrides != WIDE_VIEW else max(2, frames // 10)
+            scene, truth, path = bench_movie(overrides, length, Path(folder))
             diameter = scene.diameter_px
             width, height = scene.camera.sensor_px
 
@@ -580,19 +584,19 @@ def bench_detect(repeats: int, frames: int) -> str:
                 first, build(DetectConfig, {**defaults, "diameter_px": diameter}, "detect.toml")
             )
             size = int(np.ceil(diameter)) | 1
-            few = max(2, frames // 8)
+            few = max(2, length // 8)
             methods = {
-                f"grainpipe default ({chosen}), {cores} threads": (locator(chosen), cores, frames),
-                f"grainpipe {chosen}, 1 thread": (locator(chosen), 1, frames),
+                f"grainpipe default ({chosen}), {cores} threads": (locator(chosen), cores, length),
+                f"grainpipe {chosen}, 1 thread": (locator(chosen), 1, length),
             }
             if chosen != "fast":
-                methods[f"grainpipe fast (disk fit), {cores} threads"] = (locator("fast"), cores, frames)
+                methods[f"grainpipe fast (disk fit), {cores} threads"] = (locator("fast"), cores, length)
             else:
                 # What the last step's every row costs: the same fit on every second row of it.
                 methods[f"grainpipe fast, last step on every 2nd row, {cores} threads"] = (
                     locator("fast", fast_last_stride=2),
                     cores,
-                    frames,
+                    length,
                 )
             methods |= {
                 f"grainpipe accurate, {cores} threads": (locator("accurate"), cores, few),
@@ -603,14 +607,14 @@ def bench_detect(repeats: int, frames: int) -> str:
                         ["x", "y"]
                     ].to_numpy(),
                     1,
-                    frames,
+                    few,
                 ),
             }
             spheres = truth.groupby("frame").size().mean()
             lines += [
                 f"## Detection, {label}: {width} × {height} px, {spheres:.0f} spheres recorded per frame "
-                f"(D = {diameter:.1f} px), {frames} frames of an uncompressed 8-bit AVI, decoding included; "
-                f"median of {repeats}",
+                f"(D = {diameter:.1f} px), {length} frames of an uncompressed 8-bit AVI (the accurate and model-free "
+                f"methods and trackpy: the first {few}), decoding included; median of {repeats}",
                 "",
                 "| method | frames/s | ratio to decode | ratio to trackpy | recall | precision "
                 r"| median \|error\| / CRLB (x, y) |",
@@ -648,11 +652,17 @@ def _add_bench_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--repeats", type=int, default=5, help="interleaved repeats; medians are reported (default 5)")
     parser.add_argument("--steps", type=int, default=200, help="physics steps per timing (default 200)")
-    parser.add_argument("--frames", type=int, default=84, help="frames simulated per run (default 84)")
+    parser.add_argument(
+        "--frames",
+        type=int,
+        help="frames simulated per run (default 84; detect: 840 of the paper window, a tenth of them of the wide view)",
+    )
     parser.add_argument("-o", "--output", metavar="FILE.md", help="also write the report to this file")
 
 
 def _run_bench(args: argparse.Namespace) -> int:
+    if args.frames is None:
+        args.frames = 840 if args.what == "detect" else 84
     for name in ("repeats", "steps", "frames"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name}", "must be at least 1")

@@ -47,6 +47,7 @@ Units: pixels, origin at the centre of pixel (0, 0), x to the right, y down; lev
 
 from __future__ import annotations
 
+import functools
 import math
 
 import cv2
@@ -368,12 +369,29 @@ def neighbours(xs, ys, reach):  # pragma: no cover - compiled
 
 @numba.njit(nogil=True, cache=True, fastmath=True)
 def _normal_equations(
-    dx, dy, value, cover, glow, in_front, seen, behind, pixels, peak, plate, size, transparency, slope, scale, sums
+    dx,
+    dy,
+    value,
+    cover,
+    glow,
+    in_front,
+    seen,
+    behind,
+    pixels,
+    peak,
+    plate,
+    size,
+    with_size,
+    transparency,
+    slope,
+    scale,
+    sums,
 ):
     # pragma: no cover - compiled
     """Fill ``sums`` with the normal equations of one sphere's annulus pixels (the first ``pixels`` of the buffers)
-    for its (x, y, A, B, q): JᵀJ's upper triangle row by row, then Jᵀr, then Σr². One flat loop, so that it compiles
-    to vector code.
+    for its (x, y, A, B, q): JᵀJ's upper triangle row by row, then Jᵀr, then Σr²; the terms of q only ``with_size``
+    (left at 0 otherwise: in the plane, 21 sums a pixel take a third longer than 15). One flat loop, so that it
+    compiles to vector code.
 
     The model is the composite μ = E + T_a [A α + (B P + E_b)(1 − α)] (:func:`_gather`): α the sphere's opacity, T_a
     and E the transmittance and light of the neighbours in front of it (``cover``, ``glow``), P the plate's relative
@@ -396,28 +414,29 @@ def _normal_equations(
         jy = -g * size * dy[j]
         ja = front * (1.0 - t)
         jb = front * t * seen[j]
-        jq = 0.5 * g * r2
         s00 += jx * jx
         s01 += jx * jy
         s02 += jx * ja
         s03 += jx * jb
-        s04 += jx * jq
         s11 += jy * jy
         s12 += jy * ja
         s13 += jy * jb
-        s14 += jy * jq
         s22 += ja * ja
         s23 += ja * jb
-        s24 += ja * jq
         s33 += jb * jb
-        s34 += jb * jq
-        s44 += jq * jq
         v0 += jx * residual
         v1 += jy * residual
         v2 += ja * residual
         v3 += jb * residual
-        v4 += jq * residual
         squares += residual * residual
+        if with_size:
+            jq = 0.5 * g * r2
+            s04 += jx * jq
+            s14 += jy * jq
+            s24 += ja * jq
+            s34 += jb * jq
+            s44 += jq * jq
+            v4 += jq * residual
     sums[0] = s00
     sums[1] = s01
     sums[2] = s02
@@ -713,6 +732,7 @@ def fit_edges(image, model, xs, ys, peaks_, plates, sizes, steps, active, ep, no
                 peak,
                 plate,
                 sizes[m],
+                fit_size,
                 transparency,
                 slope,
                 scale,
@@ -932,6 +952,31 @@ def shrink(frame: np.ndarray, factor: int) -> np.ndarray:
     out = np.empty((frame.shape[0] // factor, frame.shape[1] // factor), frame.dtype if integer else np.float32)
     _block_means(frame, factor, out, integer)
     return out
+
+
+@numba.njit(nogil=True, cache=True)
+def _above(image, level):  # pragma: no cover - compiled
+    """1 where the image exceeds ``level``, else 0 (uint8, the distance transform's input)."""
+    out = np.empty(image.shape, dtype=np.uint8)
+    for r in range(image.shape[0]):
+        for c in range(image.shape[1]):
+            out[r, c] = image[r, c] > level
+    return out
+
+
+@numba.njit(nogil=True, cache=True)
+def _integer_search_input(frame, factor, threshold):  # pragma: no cover - compiled
+    """:meth:`EdgeFitLocator.search_input` of an unsigned-integer frame, in one compiled call."""
+    small = np.empty((frame.shape[0] // factor, frame.shape[1] // factor), dtype=frame.dtype)
+    _block_means(frame, factor, small, True)
+    plate, top = _histogram_levels(small, 0.05, 0.995)
+    return small, plate, top, _above(small, plate + threshold * (top - plate))
+
+
+@functools.cache
+def saturation(dtype: np.dtype) -> float:
+    """The level at which a sensor of this pixel type saturates: the integer type's maximum (inf for floats)."""
+    return float(np.iinfo(dtype).max) if dtype.kind in "ui" else np.inf
 
 
 def separation_kernel(radius_px: int) -> np.ndarray:
@@ -1361,40 +1406,36 @@ class EdgeFitLocator:
         # ∫ I 2πr dr = π R² + π³ w² / 12 (Sommerfeld's expansion of the tanh edge).
         self.area = math.pi * self.radius**2 + math.pi**3 * edge_width_px**2 / 12.0
 
-    def candidates(self, small: np.ndarray) -> tuple[tuple[np.ndarray, np.ndarray, float, float], float, float] | None:
-        """The candidate search of one grey frame, given shrunk by :attr:`factor` (module docstring, step 1): the
-        arguments of :func:`peaks` but the factor (the distance transform of the pixels above the threshold, its
-        running maximum, the lowest peak, the separation), and the frame's plate and sphere levels; None for a
-        uniform frame. The peaks themselves are taken in :func:`refine`, in the same compiled call as the fit."""
+    def search_input(self, frame: np.ndarray) -> tuple[np.ndarray, float, float, np.ndarray]:
+        """The frame shrunk by :attr:`factor` (:func:`shrink`), its plate and sphere levels (:func:`levels`), and the
+        mask (uint8) of its pixels above the threshold (module docstring, step 1). For the integer frames of a
+        camera all three come from one compiled call, which holds the GIL once instead of three times (numba's
+        dispatch holds it): a frame on two threads then held it for 3.2 % of its time, against 5.0 % (py-spy)."""
+        if frame.dtype.kind == "u":
+            return _integer_search_input(frame, self.factor, self.threshold)
+        small = shrink(frame, self.factor)
         plate, top = levels(small)
-        if not top > plate:
-            return None
-        level = plate + self.threshold * (top - plate)
-        inside = (small > level).astype(np.uint8)
-        distance = cv2.distanceTransform(inside, cv2.DIST_L2, cv2.DIST_MASK_5)
-        dilated = cv2.dilate(distance, self.kernel)
-        return (distance, dilated, 0.25 * self.shrunk_radius, self.separation), plate, top
+        return small, plate, top, _above(small, plate + self.threshold * (top - plate))
 
     def locate_array(self, frame: np.ndarray) -> np.ndarray:
         """Every sphere of one grey frame as rows (x, y, mass, size, ecc, signal, ep); all finite.
 
-        A frame costs five calls that each release the GIL (shrink, levels, the distance transform, its dilation,
-        and :func:`refine`), so that little of it holds up a second thread: on frames in memory two threads located
-        1087–1118 frames/s against 1041–1047 with the levels from numpy and the peaks taken in a call of their own."""
-        small = shrink(frame, self.factor)
-        found = self.candidates(small)
-        if found is None:
+        The candidates are searched on the shrunk frame's distance transform (module docstring, step 1), whose
+        peaks are taken in :func:`refine`, in the same compiled call as the fit."""
+        small, plate, top, inside = self.search_input(frame)
+        if not top > plate:
             return np.zeros((0, 7))
-        search, plate, top = found
         if self.plate_map.shape[0] > 1 and self.plate_map.shape != frame.shape:
             raise ValueError(f"a frame of {frame.shape} against a plate map of {self.plate_map.shape}")
+        distance = cv2.distanceTransform(inside, cv2.DIST_L2, cv2.DIST_MASK_5)
+        dilated = cv2.dilate(distance, self.kernel)
         return refine(
             frame,
             small,
             plate + self.threshold * (top - plate),
             self.factor,
             self.plate_map,
-            search,
+            (distance, dilated, 0.25 * self.shrunk_radius, self.separation),
             plate,
             top,
             self.radius,
@@ -1404,7 +1445,7 @@ class EdgeFitLocator:
             self.last_stride,
             self.fit_size,
             self.area,
-            float(np.iinfo(frame.dtype).max) if frame.dtype.kind in "ui" else np.inf,
+            saturation(frame.dtype),
         )
 
 

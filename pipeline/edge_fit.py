@@ -664,8 +664,9 @@ def fit_edges(image, model, xs, ys, peaks_, plates, sizes, steps, active, ep, no
     sphere's annulus with its neighbours as they stand (:func:`_gather`): those that have stepped already in this
     sweep at their new centres and peaks (Gauss–Seidel, in the order of the spheres; the neighbours' order in depth
     is taken at the sweep's start). Against block-Jacobi steps (every neighbour as it stood before the sweep), the
-    default two steps came from 0.99 / 0.97 to 0.92 / 0.92 × the CRLB at φ = 0.80 (paper window, D estimated), from
-    1.93 / 1.91 to 1.72 / 1.72 out of the plane with ``fit_size``, and stayed within 1 % at φ = 0.50–0.72.
+    default two steps (the first then on nine rows) came from 0.99 / 0.97 to 0.92 / 0.92 × the CRLB at φ = 0.80
+    (paper window, D estimated), from 1.93 / 1.91 to 1.72 / 1.72 out of the plane with ``fit_size`` and from 1.32
+    to 1.00 on the wide view's 14-px spheres, and stayed within 1 % at φ = 0.50–0.72.
     ``plate_map`` is the plate's relative brightness per pixel (:func:`pipeline.detect.estimate_plate`), or a 1 × 1
     array for an even plate; each sphere's B then scales it. ``model`` holds what the frame's spheres share:
     (``plate_map``, ``fit_size``, ``transparency``, ``slope``, R, the last step's row stride, ``clip`` the saturation

@@ -14,6 +14,7 @@ from pipeline.edge_fit import (
     TABLE_STEP_PX2,
     TRANSMITTANCE_REACH_PX,
     bottom_first,
+    levels,
     neighbours,
     opacity_tables,
     shrink,
@@ -42,6 +43,19 @@ def test_the_opacity_table_is_the_ideal_particle_averaged_over_a_pixel():
     r = np.sqrt(np.arange(len(transparency)) * TABLE_STEP_PX2)
     assert np.all(transparency[r < radius - inner] == 0.0) and np.all(transparency[r > radius + outer] == 1.0)
     assert np.all(slope[(r > radius - 3) & (r < radius + 3)] < 0)  # the profile falls through the edge
+
+
+@pytest.mark.parametrize("dtype, top", [(np.uint8, 256), (np.uint16, 4096), (np.uint8, 3)])
+def test_the_levels_of_an_integer_frame_are_its_5th_and_99_5th_percentiles(dtype, top):
+    # The lowest value whose cumulative count reaches 5 % and 99.5 % of the pixels, counted here with numpy.
+    rng = np.random.default_rng(7)
+    for shape in ((1, 1), (7, 13), (128, 128)):
+        image = rng.integers(0, top, shape).astype(dtype)
+        cumulative = np.cumsum(np.bincount(image.ravel()))
+        expected = np.searchsorted(cumulative, [0.05 * image.size, 0.995 * image.size], side="left")
+        assert levels(image) == (float(expected[0]), float(expected[1]))
+    assert levels(np.full((5, 5), 9, dtype=dtype)) == (9.0, 9.0)
+    assert levels(np.zeros((0, 4), dtype=dtype)) == (0.0, 0.0)
 
 
 def test_fitting_each_size_places_an_overlapping_pair_at_different_heights():

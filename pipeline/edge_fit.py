@@ -95,6 +95,8 @@ HIDDEN_BETTER_FIT = 0.8
 """A hidden sphere beyond those bounds is kept if, with it, the spheres whose annulus it reaches leave at most this
 fraction of the squared residual they left without it: in a cluster its neighbours' fits improve with it (out of
 the plane the recall rose from 0.990 to 0.993, the precision fell from 0.99981 to 0.9995)."""
+LEVEL_QUANTILES = (0.05, 0.995)
+"""The plate and sphere levels of a frame are these quantiles of its pixels (:func:`levels`)."""
 NONE = -1.0e30
 """Marks a crossing not found (NaN tests do not survive fastmath)."""
 
@@ -915,10 +917,11 @@ def _histogram_levels(image, low, high):  # pragma: no cover - compiled
 
 
 def levels(image: np.ndarray) -> tuple[float, float]:
-    """Plate and sphere levels of a frame: its 5th and 99.5th percentiles (from a histogram for integer pixels)."""
+    """Plate and sphere levels of a frame: its 5th and 99.5th percentiles, :data:`LEVEL_QUANTILES` (from a
+    histogram for integer pixels)."""
     if image.dtype.kind == "u":
-        return _histogram_levels(image, 0.05, 0.995)
-    low, high = percentiles(image, (5.0, 99.5))
+        return _histogram_levels(image, *LEVEL_QUANTILES)
+    low, high = percentiles(image, (100.0 * LEVEL_QUANTILES[0], 100.0 * LEVEL_QUANTILES[1]))
     return low, high
 
 
@@ -970,12 +973,13 @@ def _integer_search_input(frame, factor, threshold):  # pragma: no cover - compi
     """:meth:`EdgeFitLocator.search_input` of an unsigned-integer frame, in one compiled call."""
     small = np.empty((frame.shape[0] // factor, frame.shape[1] // factor), dtype=frame.dtype)
     _block_means(frame, factor, small, True)
-    plate, top = _histogram_levels(small, 0.05, 0.995)
-    return small, plate, top, _above(small, plate + threshold * (top - plate))
+    plate, top = _histogram_levels(small, LEVEL_QUANTILES[0], LEVEL_QUANTILES[1])
+    level = plate + threshold * (top - plate)
+    return small, plate, top, level, _above(small, level)
 
 
 @functools.cache
-def saturation(dtype: np.dtype) -> float:
+def _saturation(dtype: np.dtype) -> float:
     """The level at which a sensor of this pixel type saturates: the integer type's maximum (inf for floats)."""
     return float(np.iinfo(dtype).max) if dtype.kind in "ui" else np.inf
 
@@ -1407,23 +1411,25 @@ class EdgeFitLocator:
         # ∫ I 2πr dr = π R² + π³ w² / 12 (Sommerfeld's expansion of the tanh edge).
         self.area = math.pi * self.radius**2 + math.pi**3 * edge_width_px**2 / 12.0
 
-    def search_input(self, frame: np.ndarray) -> tuple[np.ndarray, float, float, np.ndarray]:
-        """The frame shrunk by :attr:`factor` (:func:`shrink`), its plate and sphere levels (:func:`levels`), and the
-        mask (uint8) of its pixels above the threshold (module docstring, step 1). For the integer frames of a
-        camera all three come from one compiled call, which holds the GIL once instead of three times (numba's
-        dispatch holds it): a frame on two threads then held it for 3.2 % of its time, against 5.0 % (py-spy)."""
+    def search_input(self, frame: np.ndarray) -> tuple[np.ndarray, float, float, float, np.ndarray]:
+        """The frame shrunk by :attr:`factor` (:func:`shrink`), its plate and sphere levels (:func:`levels`), the
+        threshold between them and the mask (uint8) of its pixels above it (module docstring, step 1). For the
+        integer frames of a camera all of them come from one compiled call, which holds the GIL once instead of three
+        times (numba's dispatch holds it): a frame on two threads then held it for 3.2 % of its time, against 5.0 %
+        (py-spy)."""
         if frame.dtype.kind == "u":
             return _integer_search_input(frame, self.factor, self.threshold)
         small = shrink(frame, self.factor)
         plate, top = levels(small)
-        return small, plate, top, _above(small, plate + self.threshold * (top - plate))
+        level = plate + self.threshold * (top - plate)
+        return small, plate, top, level, _above(small, level)
 
     def locate_array(self, frame: np.ndarray) -> np.ndarray:
         """Every sphere of one grey frame as rows (x, y, mass, size, ecc, signal, ep); all finite.
 
         The candidates are searched on the shrunk frame's distance transform (module docstring, step 1), whose
         peaks are taken in :func:`refine`, in the same compiled call as the fit."""
-        small, plate, top, inside = self.search_input(frame)
+        small, plate, top, level, inside = self.search_input(frame)
         if not top > plate:
             return np.zeros((0, 7))
         if self.plate_map.shape[0] > 1 and self.plate_map.shape != frame.shape:
@@ -1433,7 +1439,7 @@ class EdgeFitLocator:
         return refine(
             frame,
             small,
-            plate + self.threshold * (top - plate),
+            level,
             self.factor,
             self.plate_map,
             (distance, dilated, 0.25 * self.shrunk_radius, self.separation),
@@ -1446,7 +1452,7 @@ class EdgeFitLocator:
             self.last_stride,
             self.fit_size,
             self.area,
-            saturation(frame.dtype),
+            _saturation(frame.dtype),
         )
 
 

@@ -1,11 +1,42 @@
 """grainpipe's analysis side: movie readers, detection, linking, structure metrics, the run-file store and the CLI.
 
+The stages are one call each, importable from here (imported on first use, so that ``import pipeline`` stays quick):
+
+* :func:`detect_movie` — every sphere of every frame of a movie, and what detection decided (D, method, notes);
+* :func:`link_detections` — detections into trajectories;
+* :func:`measure` — the paper's measures of a movie from its tracks (or its ground truth);
+* :func:`open_run` and :func:`write_stage` — run files.
+
 The package never imports :mod:`synthetic`; the two meet only at the run file's data contract.
 """
 
+from importlib import import_module
 from importlib.metadata import PackageNotFoundError, version
 
 try:
     __version__ = version("grainpipe")
 except PackageNotFoundError:  # running from a source tree that was never installed
     __version__ = "0+unknown"
+
+_API = {
+    "detect_movie": "pipeline.detect",
+    "Detections": "pipeline.detect",
+    "DetectConfig": "pipeline.detect",
+    "link_detections": "pipeline.link",
+    "Tracks": "pipeline.link",
+    "LinkConfig": "pipeline.link",
+    "measure": "pipeline.metrics",
+    "MovieResult": "pipeline.metrics",
+    "MetricsConfig": "pipeline.metrics",
+    "open_run": "pipeline.store",
+    "write_stage": "pipeline.store",
+    "open_movie": "pipeline.readers",
+    "InputError": "pipeline.errors",
+}
+__all__ = sorted(_API)
+
+
+def __getattr__(name: str):
+    if name in _API:
+        return getattr(import_module(_API[name]), name)
+    raise AttributeError(f"module 'pipeline' has no attribute {name!r}")

@@ -1,6 +1,6 @@
 """The ``grainpipe`` command line: one subcommand per stage.
 
-Subcommands are :class:`Command` objects. The analysis side's own (``detect``, ``info``, ``export``) are listed in
+Subcommands are :class:`pipeline.command.Command` objects. The analysis side's own are listed in
 :mod:`pipeline.commands`; other packages add theirs through the ``grainpipe.commands`` entry-point group, so this
 package never imports them. Every subcommand takes ``--quiet``, those with a configuration also ``--config FILE``
 and ``--set key=value`` (repeatable); each exits 0 on success and 2 on bad input with one line on standard error
@@ -10,43 +10,17 @@ that names the file and the problem.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 from importlib.metadata import entry_points
-from pathlib import Path
 from typing import NoReturn
 
 from pipeline import __version__
+from pipeline.command import Command
 from pipeline.errors import InputError
 
 ENTRY_POINT_GROUP = "grainpipe.commands"
-COMMAND_ORDER = (
-    "simulate",
-    "render",
-    "detect",
-    "link",
-    "metrics",
-    "curve",
-    "run",
-    "sweep",
-    "validate",
-    "bench",
-    "export",
-    "info",
-)
-
-
-@dataclass(frozen=True)
-class Command:
-    """A subcommand: its name, one-line help, how it adds its arguments and what it runs."""
-
-    name: str
-    help: str
-    add_arguments: Callable[[argparse.ArgumentParser], None]
-    run: Callable[[argparse.Namespace], int | None]
-    takes_config: bool = True
+COMMAND_ORDER = ("simulate", "render", "detect", "link", "metrics", "validate", "bench", "export", "info")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -56,28 +30,11 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
 
 
-def output_path(text: str) -> Path:
-    """An output path argument, checked for a folder that exists before any work starts."""
-    path = Path(text)
-    folder = path.parent if str(path.parent) else Path(".")
-    if not folder.is_dir():
-        raise InputError(path, f"cannot be written: folder {folder} does not exist")
-    if path.is_dir():
-        raise InputError(path, "is a folder; give a file name")
-    if not os.access(folder, os.W_OK):
-        raise InputError(path, f"cannot be written: folder {folder} is not writable")
-    return path
-
-
-def _builtin_commands() -> list[Command]:
-    from pipeline import commands
-
-    return list(commands.COMMANDS)
-
-
 def discover_commands() -> list[Command]:
     """The analysis side's commands and those registered by other installed packages, in the design's order."""
-    found = {command.name: command for command in _builtin_commands()}
+    from pipeline.commands import COMMANDS
+
+    found = {command.name: command for command in COMMANDS}
     for point in entry_points(group=ENTRY_POINT_GROUP):
         command = point.load()
         found.setdefault(command.name, command)

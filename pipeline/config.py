@@ -5,13 +5,17 @@ are nested dataclasses. ``build`` turns the mapping read from TOML into an insta
 keys, wrong types and out-of-range values with an :class:`~pipeline.errors.InputError` that names the file and the
 dotted key. Cross-field rules live in a class's ``problems()`` method, which yields ``(key, problem)`` pairs.
 
-Defaults live in the TOML files under ``configs/``; a file may start from another with ``extends = "other.toml"``
-(a path relative to the file) and change only what differs.
+Defaults live in the TOML files under ``configs/``, installed with the package as ``pipeline.configs``
+(:func:`defaults_folder`); a file may start from another with ``extends = "other.toml"`` (a path relative to the
+file) and change only what differs. A stage's configuration is its defaults, then a user's file, then single keys
+(:func:`stage_settings`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import importlib.resources
 import math
 import os
 import sys
@@ -31,6 +35,34 @@ from pipeline.errors import InputError
 T = TypeVar("T")
 
 EXTENDS_KEY = "extends"
+
+
+@functools.cache
+def defaults_folder() -> Path:
+    """The folder of the configuration defaults shipped with the package: ``configs/`` of the source tree, installed
+    as the package data ``pipeline.configs``."""
+    return Path(str(importlib.resources.files("pipeline.configs")))
+
+
+def stage_settings(
+    name: str,
+    config_file: str | os.PathLike[str] | None = None,
+    overrides: Iterable[str] = (),
+    settings: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """A stage's configuration as a mapping: the defaults ``configs/<name>.toml``, then ``config_file``, then
+    ``overrides`` (``key=value`` strings, the CLI's ``--set``), then ``settings`` (keys given by name, as the
+    stage's own options and keyword arguments give them).
+
+    Examples
+    --------
+    >>> stage_settings("link", settings={"memory": 5}, overrides=["predict=false"])["memory"]
+    5
+    """
+    data = read_toml(defaults_folder() / f"{name}.toml")
+    if config_file is not None:
+        data = merge(data, read_toml(config_file))
+    return merge(merge(data, parse_overrides(overrides)), settings or {})
 
 
 def bounded(

@@ -10,20 +10,29 @@ candidates, so a search range at which trackpy raises ``SubnetOversizeException`
 with the number of candidate pairs.
 
 The tracker holds only the active tracks (those seen within the last ``memory + 1`` frames), so its memory does not
-grow with the length of the movie.
+grow with the length of the movie. :class:`Linking` streams a movie's detections through it in chunks, and
+:func:`link_detections` links a detections table in one call; ``grainpipe link`` and a sweep worker use the same.
 """
 
 from __future__ import annotations
 
+import os
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+import pandas as pd
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import min_weight_full_bipartite_matching
 from scipy.spatial import cKDTree
 
-from pipeline.config import bounded
+from pipeline.config import bounded, build, stage_settings, to_mapping
+from pipeline.errors import InputError
 
+ROWS_PER_CHUNK = 1 << 16
+"""Tracks are handed on in chunks of at least this many rows (and one frame's at most more)."""
+TRACK_COLUMNS = ("frame", "particle", "x", "y")
 CANDIDATES_PER_TRACK = 3
 """Nearest detections asked of the KD-tree per track; a track with this many in range gets all of them instead."""
 
@@ -259,3 +268,192 @@ def assign(
     link = (row_index < tracks) & (col_index < detections)
     track_of[col_index[link]] = row_index[link]
     return track_of
+
+
+Frames = Iterable[tuple[int, Mapping[str, np.ndarray]]]
+"""Detections frame by frame, in increasing frame order: ``(frame, {"x": …, "y": …})`` (px), as
+:meth:`pipeline.store.RunFile.frames` streams them from a run file and :func:`frames_of` from a table."""
+
+
+def frames_of(table: pd.DataFrame, source: str | os.PathLike[str] = "the table") -> Iterator[tuple[int, dict]]:
+    """The detections of a table with columns ``frame, x, y`` (px), frame by frame in increasing order (the table
+    is checked at once, before any frame is asked for).
+
+    Raises
+    ------
+    InputError
+        If a column is missing or ``frame`` holds anything but whole numbers, naming ``source``.
+    """
+    missing = [column for column in ("frame", "x", "y") if column not in table]
+    if missing:
+        raise InputError(source, f"has no column {', '.join(missing)} (a table of detections needs frame, x, y)")
+    if not np.issubdtype(table.frame.dtype, np.number) or not np.all(np.mod(table.frame.dropna(), 1) == 0):
+        raise InputError(source, "column frame must hold whole numbers")
+    if table.frame.isna().any():
+        raise InputError(source, f"column frame is empty in row {int(np.flatnonzero(table.frame.isna())[0])}")
+    table = table.sort_values("frame", kind="stable")
+    return (
+        (int(frame), {"x": part.x.to_numpy(float), "y": part.y.to_numpy(float)})
+        for frame, part in table.groupby("frame", sort=True)
+    )
+
+
+@dataclass
+class Linking:
+    """A movie's linking as it streams: the tracker, how long each track is so far, and what was linked.
+
+    ``source`` names the detections in errors.
+    """
+
+    tracker: Tracker
+    config: LinkConfig
+    source: str
+    lengths: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    rows: int = 0
+    frames: int = 0
+
+    @property
+    def attrs(self) -> dict[str, Any]:
+        """What the run file records of the linking."""
+        return {"search_range_px": self.tracker.search_range, "memory": self.tracker.memory}
+
+    @property
+    def tracks(self) -> int:
+        """Tracks that hold at least one detection."""
+        return int(np.count_nonzero(self.lengths))
+
+    def chunks(
+        self,
+        frames: Frames,
+        rows_per_chunk: int | None = None,
+        progress: Callable[[Iterable, int | None], Iterable] | None = None,
+    ) -> Iterator[pd.DataFrame]:
+        """The tracks table (``frame, particle, x, y``) in chunks of about ``rows_per_chunk`` rows; the last may be
+        empty. ``progress`` wraps the frames (a progress bar).
+
+        Raises
+        ------
+        InputError
+            At a NaN or infinite position, naming the frame and the row.
+        """
+        rows_per_chunk = rows_per_chunk or ROWS_PER_CHUNK
+        pending: list[pd.DataFrame] = []
+        held = 0
+        for frame, columns in progress(frames, None) if progress else frames:
+            positions = np.column_stack([columns["x"], columns["y"]])
+            if not np.isfinite(positions).all():
+                row = int(np.flatnonzero(~np.isfinite(positions).all(axis=1))[0])
+                raise InputError(self.source, f"frame {frame}: position {row} of the frame is NaN or infinite")
+            ids = self.tracker.link(frame, positions)
+            if self.tracker.started > len(self.lengths):  # grow geometrically: one resize per doubling
+                grown = max(self.tracker.started, 2 * len(self.lengths))
+                self.lengths = np.concatenate([self.lengths, np.zeros(grown - len(self.lengths), np.int64)])
+            np.add.at(self.lengths, ids, 1)
+            pending.append(
+                pd.DataFrame(
+                    {
+                        "frame": np.full(len(ids), frame, np.int64),
+                        "particle": ids,
+                        "x": positions[:, 0],
+                        "y": positions[:, 1],
+                    }
+                )
+            )
+            held += len(ids)
+            self.rows += len(ids)
+            self.frames += 1
+            if held >= rows_per_chunk:
+                yield pd.concat(pending, ignore_index=True)
+                pending, held = [], 0
+        if pending:
+            yield pd.concat(pending, ignore_index=True)
+        else:
+            yield pd.DataFrame(
+                {"frame": np.zeros(0, np.int64), "particle": np.zeros(0, np.int64), "x": np.zeros(0), "y": np.zeros(0)}
+            )
+
+    def lengths_of(self, chunk: pd.DataFrame) -> np.ndarray:
+        """Each row's track length in frames, once every frame is linked (the ``length`` column of the tracks)."""
+        return self.lengths[chunk.particle.to_numpy()]
+
+
+def plan_linking(
+    settings: Mapping[str, Any], diameter_px: float | None, fps: float | None, source: str | os.PathLike[str]
+) -> Linking:
+    """A :class:`Linking` for the configuration ``settings`` (a mapping of :class:`LinkConfig`'s keys), its search
+    range from them or from D (px) and the fps.
+
+    Raises
+    ------
+    InputError
+        If the configuration is not valid, or the search range is neither given nor follows from D and the fps.
+    """
+    config = build(LinkConfig, settings, source="link.toml")
+    try:
+        search_range = config.search_range(diameter_px, fps)
+    except ValueError as error:
+        raise InputError(source, f"{error}: give --search-range PX, or --diameter-px and --fps") from None
+    return Linking(
+        Tracker(search_range=search_range, memory=config.memory, predict=config.predict), config, str(source)
+    )
+
+
+@dataclass(frozen=True)
+class Tracks:
+    """What :func:`link_detections` linked.
+
+    Attributes
+    ----------
+    table
+        ``frame, particle, x, y`` (px) and each track's ``length`` in frames.
+    config
+        The linking parameters as used.
+    attrs
+        What a run file records of them (the search range in px, the memory).
+    """
+
+    table: pd.DataFrame
+    config: LinkConfig
+    attrs: Mapping[str, Any]
+
+    @property
+    def search_range_px(self) -> float:
+        return float(self.attrs["search_range_px"])
+
+
+def link_detections(
+    detections: Any,
+    config: LinkConfig | Mapping[str, Any] | None = None,
+    *,
+    diameter_px: float | None = None,
+    fps: float | None = None,
+    **settings: Any,
+) -> Tracks:
+    """Link a movie's detections into trajectories, as ``grainpipe link`` does.
+
+    Parameters
+    ----------
+    detections
+        A table with columns ``frame, x, y`` (px), or what :func:`pipeline.detect.detect_movie` returns (its D and
+        fps are then used).
+    config
+        Linking parameters (:class:`LinkConfig` or a mapping of its keys); default ``configs/link.toml``.
+    diameter_px, fps
+        D in px and the frame rate, from which the search range follows unless it is given.
+    **settings
+        Single keys of the configuration, e.g. ``search_range_px=5.0`` or ``memory=0``.
+
+    Examples
+    --------
+    >>> table = pd.DataFrame({"frame": [0, 0, 1, 1], "x": [0.0, 10.0, 10.5, 0.4], "y": [0.0, 0.0, 0.2, 0.1]})
+    >>> link_detections(table, search_range_px=3.0).table.particle.tolist()
+    [0, 1, 1, 0]
+    """
+    table = getattr(detections, "table", detections)
+    known = getattr(detections, "attrs", {})
+    data = to_mapping(config) if isinstance(config, LinkConfig) else dict(config or stage_settings("link"))
+    data.update(settings)
+    linking = plan_linking(data, diameter_px or known.get("diameter_px"), fps or known.get("fps"), "the detections")
+    tracks = pd.concat(list(linking.chunks(frames_of(table, "the detections"))), ignore_index=True)
+    tracks["length"] = linking.lengths_of(tracks)
+    return Tracks(tracks, linking.config, linking.attrs)

@@ -29,14 +29,15 @@ Per-movie uncertainties of per-frame measures use the integrated autocorrelation
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numba
 import numpy as np
 import pandas as pd
 from scipy.spatial import Delaunay, QhullError, cKDTree
 
-from pipeline.config import bounded
+from pipeline.config import bounded, build, stage_settings
 
 DEGENERATE_RIDGE = 1e-7
 """Voronoi ridges shorter than this (in D) join sites that only touch at a vertex (four cocircular sites)."""
@@ -508,9 +509,28 @@ def cage_lindemann(
 FRAME_COLUMNS = ("frame", "n_particles", "n_cells", "psi6", "frac_a", "frac_b", "frac_c", "g_contact", "bond_length")
 
 
+MOVIE_COLUMNS = (
+    "phi",
+    "psi6",
+    "psi6_err",
+    "gamma_m",
+    "gamma_m_err",
+    "g_contact",
+    "g_contact_err",
+    "frac_a",
+    "frac_a_err",
+    "frac_b",
+    "frac_b_err",
+    "frac_c",
+    "frac_c_err",
+)
+"""The leading columns of ``movie_metrics`` (the data contract); the others follow in alphabetical order."""
+
+
 @dataclass(frozen=True)
 class MovieResult:
-    """What :func:`measure` returns: the four tables of the data contract and the per-cell table."""
+    """What :func:`measure` returns: the four tables of the data contract, the per-cell table, the frames masked
+    (and why), the parameters used and what a run file records of the measurement."""
 
     frame_metrics: pd.DataFrame
     movie_metrics: pd.DataFrame
@@ -518,23 +538,146 @@ class MovieResult:
     zeta_hist: pd.DataFrame
     cells: pd.DataFrame
     masked: dict[str, int]
+    config: MetricsConfig
+    attrs: dict[str, Any]
+
+    def tables(self) -> dict[str, pd.DataFrame]:
+        """The tables a run file's ``metrics`` group holds, by name."""
+        return {
+            "frame_metrics": self.frame_metrics,
+            "movie_metrics": self.movie_metrics,
+            "gofr": self.gofr,
+            "zeta_hist": self.zeta_hist,
+            "cells": self.cells,
+        }
+
+
+@dataclass
+class _Frames:
+    """The per-frame results of :func:`measure` gathered over a movie: the rows of ``frame_metrics``, the summed
+    g(r), and per kept cell its frame, particle, ζ, neighbour count and local ψ6; for the Lindemann ratios each
+    frame's positions and bond pairs."""
+
+    contact: np.ndarray
+    rows: list[tuple] = field(default_factory=list)
+    g_sum: np.ndarray | float = 0.0
+    g_frames: int = 0
+    cell_parts: list[dict[str, np.ndarray]] = field(default_factory=list)
+    bond_sum: float = 0.0
+    bond_count: int = 0
+    masked: dict[str, int] = field(default_factory=dict)
+    positions_of: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=dict)
+    pairs_of: dict[int, np.ndarray] = field(default_factory=dict)
+
+    def add(
+        self,
+        index: int,
+        points: np.ndarray,
+        ids: np.ndarray | None,
+        window: np.ndarray,
+        r_max: float,
+        config: MetricsConfig,
+    ) -> None:
+        """Measure one frame's ``points`` (D, in the analysed window) and keep what the movie's measures need."""
+        cells = voronoi_cells(points, window, config.duplicate_diameters)
+        if cells.masked:
+            self.masked[cells.masked] = self.masked.get(cells.masked, 0) + 1
+        kept = cells.kept
+        zeta = cells.zeta[kept]
+        n_cells = len(zeta)
+        if n_cells:
+            fractions = np.bincount(classify(zeta, config.class_a_below, config.class_c_from), minlength=3) / n_cells
+        else:
+            fractions = np.full(3, np.nan)
+        g = pair_correlation(points, window, r_max, config.gofr_bin_diameters)[1]
+        if len(points) >= 2:
+            self.g_sum = self.g_sum + g
+            self.g_frames += 1
+        psi6 = cells.psi6[kept]
+        self.rows.append(
+            (
+                index,
+                len(points),
+                n_cells,
+                abs(psi6.mean()) if n_cells else np.nan,
+                *fractions,
+                float(self.contact @ g),
+                cells.bonds.mean() if len(cells.bonds) else np.nan,
+            )
+        )
+        self.bond_sum += float(cells.bonds.sum())
+        self.bond_count += len(cells.bonds)
+        labels = ids if ids is not None else np.arange(len(points))
+        self.cell_parts.append(
+            {
+                "frame": np.full(n_cells, index, dtype=np.int64),
+                "particle": labels[kept],
+                "zeta": zeta,
+                "neighbours": cells.neighbours[kept],
+                "psi6": psi6,
+            }
+        )
+        if ids is not None:
+            self.positions_of[index] = (ids, points[:, 0], points[:, 1])
+            self.pairs_of[index] = ids[cells.pairs]
+
+    def cells(self) -> pd.DataFrame:
+        """The per-cell table: frame, particle, ζ, neighbour count, |ψ6| and arg ψ6 of every kept cell."""
+
+        def joined(name: str, empty: np.ndarray) -> np.ndarray:
+            return np.concatenate([part[name] for part in self.cell_parts]) if self.cell_parts else empty
+
+        psi6 = joined("psi6", np.zeros(0, complex))
+        return pd.DataFrame(
+            {
+                "frame": joined("frame", np.zeros(0, np.int64)),
+                "particle": joined("particle", np.zeros(0, np.int64)).astype(np.int64),
+                "zeta": joined("zeta", np.zeros(0)),
+                "neighbours": joined("neighbours", np.zeros(0, np.int64)),
+                "psi6_abs": np.abs(psi6),
+                "psi6_arg": np.angle(psi6),
+            }
+        )
 
 
 def measure(
     table: pd.DataFrame,
     diameter_px: float,
-    window_px: Window,
-    config: MetricsConfig,
+    window_px: Window | tuple[float, float],
+    config: MetricsConfig | None = None,
     phi: float | None = None,
 ) -> MovieResult:
     """Every measure of one movie from a table ``frame, x, y`` (px) and, for the Lindemann ratios, ``particle``.
 
-    The window analysed is ``window_px`` shrunk by ``edge_margin_diameters`` on every side, and only the spheres whose
-    centres lie in it are used: a sphere cut by the frame's edge is found by some detectors and not others, and an
-    estimator that assumed the whole frame while missing those spheres would be biased (g(r) by up to the ratio of
-    the two areas). Positions are shifted to the analysed window's corner and divided by D before anything is
-    computed, so the results do not depend on where the window lies in the camera's coordinates.
+    The window analysed is ``window_px`` (a :class:`Window`, or the frame's (width, height) in px) shrunk by
+    ``edge_margin_diameters`` on every side, and only the spheres whose centres lie in it are used: a sphere cut by
+    the frame's edge is found by some detectors and not others, and an estimator that assumed the whole frame while
+    missing those spheres would be biased (g(r) by up to the ratio of the two areas). Positions are shifted to the
+    analysed window's corner and divided by D before anything is computed, so the results do not depend on where
+    the window lies in the camera's coordinates. ``config`` defaults to ``configs/metrics.toml``; ``phi`` is kept
+    beside the measures (and gives Henderson's contact value).
+
+    Raises
+    ------
+    ValueError
+        For D that is not positive, a window smaller than 3 D, or a NaN or infinite position.
+
+    Examples
+    --------
+    A perfect triangular lattice: every kept cell a regular hexagon (class A), |ψ6| = 1.
+
+    >>> rows, cols = np.mgrid[0:14, 0:14]
+    >>> x, y = 20.0 * (cols + 0.5 * (rows % 2)) + 10, 20.0 * np.sqrt(3) / 2 * rows + 10
+    >>> table = pd.DataFrame({"frame": 0, "x": x.ravel(), "y": y.ravel()})
+    >>> result = measure(table, diameter_px=20.0, window_px=(300, 250))
+    >>> movie = result.movie_metrics.iloc[0]
+    >>> round(float(movie.psi6), 6), float(movie.frac_a)
+    (1.0, 1.0)
     """
+    if config is None:
+        config = build(MetricsConfig, stage_settings("metrics"), source="metrics.toml")
+    if not isinstance(window_px, Window):
+        window_px = Window.of_frame(*window_px)
     if not diameter_px or diameter_px <= 0:
         raise ValueError(f"D must be a positive number of px, not {diameter_px}")
     width, height = window_px.size
@@ -556,78 +699,21 @@ def measure(
     order = np.argsort(frame, kind="stable")
     bounds = np.flatnonzero(np.diff(frame[order])) + 1
     edges = np.arange(round(r_max / config.gofr_bin_diameters) + 1) * config.gofr_bin_diameters
-    contact = contact_weights(edges, config.contact_fit_diameters)
-    rows = []
-    g_sum, g_frames = np.zeros(len(edges) - 1), 0
-    zeta_all, particle_all, frame_all, neighbours_all, psi6_all = [], [], [], [], []
-    bond_sum, bond_count = 0.0, 0
-    masked: dict[str, int] = {}
-    positions_of: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-    pairs_of: dict[int, np.ndarray] = {}
+    frames = _Frames(contact=contact_weights(edges, config.contact_fit_diameters), g_sum=np.zeros(len(edges) - 1))
     for part in np.split(order, bounds) if len(order) else []:
-        index = int(frame[part[0]])
         points = np.column_stack([x[part], y[part]])
-        cells = voronoi_cells(points, window, config.duplicate_diameters)
-        if cells.masked:
-            masked[cells.masked] = masked.get(cells.masked, 0) + 1
-        kept = cells.kept
-        zeta = cells.zeta[kept]
-        n_cells = len(zeta)
-        if n_cells:
-            classes = classify(zeta, config.class_a_below, config.class_c_from)
-            fractions = np.bincount(classes, minlength=3) / n_cells
-        else:
-            fractions = np.full(3, np.nan)
-        g = pair_correlation(points, window, r_max, config.gofr_bin_diameters)[1]
-        if len(points) >= 2:
-            g_sum += g
-            g_frames += 1
-        psi6 = cells.psi6[kept]
-        rows.append(
-            (
-                index,
-                len(points),
-                n_cells,
-                abs(psi6.mean()) if n_cells else np.nan,
-                *fractions,
-                float(contact @ g),
-                cells.bonds.mean() if len(cells.bonds) else np.nan,
-            )
-        )
-        bond_sum += float(cells.bonds.sum())
-        bond_count += len(cells.bonds)
-        ids = particle[part] if particle is not None else np.arange(len(part))
-        zeta_all.append(zeta)
-        psi6_all.append(psi6)
-        neighbours_all.append(cells.neighbours[kept])
-        particle_all.append(ids[kept])
-        frame_all.append(np.full(n_cells, index, dtype=np.int64))
-        if particle is not None:
-            positions_of[index] = (ids, x[part], y[part])
-            pairs_of[index] = ids[cells.pairs]
-
-    frame_metrics = pd.DataFrame(rows, columns=list(FRAME_COLUMNS))
-    g_mean = g_sum / g_frames if g_frames else np.full(len(edges) - 1, np.nan)
+        frames.add(int(frame[part[0]]), points, particle[part] if particle is not None else None, window, r_max, config)
+    frame_metrics = pd.DataFrame(frames.rows, columns=list(FRAME_COLUMNS))
+    g_mean = frames.g_sum / frames.g_frames if frames.g_frames else np.full(len(edges) - 1, np.nan)
     gofr = pd.DataFrame({"r": 0.5 * (edges[1:] + edges[:-1]), "g": g_mean})
-    zetas = np.concatenate(zeta_all) if zeta_all else np.zeros(0)
-    zeta_edges = np.arange(1.0, config.zeta_max + 0.5 * config.zeta_bin, config.zeta_bin)
-    density = np.histogram(zetas, bins=zeta_edges, density=False)[0].astype(np.float64)
-    if density.sum() > 0:
-        density /= len(zetas) * config.zeta_bin  # over every kept cell, those beyond zeta_max included
-    zeta_hist = pd.DataFrame({"zeta": 0.5 * (zeta_edges[1:] + zeta_edges[:-1]), "p": density})
-
-    bond_length = bond_sum / bond_count if bond_count else float("nan")
-    movie = {"phi": float(phi) if phi is not None else np.nan}
-    for name in ("psi6", "frac_a", "frac_b", "frac_c"):
-        movie[name] = float(np.nanmean(frame_metrics[name])) if frame_metrics[name].notna().any() else np.nan
-        movie[f"{name}_err"] = correlated_error(frame_metrics[name].to_numpy())
-    movie["g_contact"] = float(contact @ g_mean)
-    movie["g_contact_err"] = correlated_error(frame_metrics.g_contact.to_numpy())
-    movie["g_contact_henderson"] = henderson_contact(phi) if phi is not None else np.nan
+    cells = frames.cells()
+    zeta_hist = _zeta_histogram(cells.zeta.to_numpy(), config)
+    bond_length = frames.bond_sum / frames.bond_count if frames.bond_count else float("nan")
+    movie = _movie_row(frame_metrics, frames, g_mean, bond_length, phi)
     if particle is not None:
         positions = pd.DataFrame({"frame": frame, "particle": particle, "x": x, "y": y})
         gamma, gamma_err, segments = lindemann(positions, bond_length, config.min_track_frames, config.max_gap_frames)
-        cage, cage_err = cage_lindemann(positions_of, pairs_of, config.cage_lag_frames, bond_length)
+        cage, cage_err = cage_lindemann(frames.positions_of, frames.pairs_of, config.cage_lag_frames, bond_length)
     else:
         gamma = gamma_err = cage = cage_err = np.nan
         segments = 0
@@ -640,33 +726,34 @@ def measure(
         frames=float(len(frame_metrics)),
         cells=float(frame_metrics.n_cells.sum()),
         segments=float(segments),
-        masked_frames=float(sum(masked.values())),
+        masked_frames=float(sum(frames.masked.values())),
     )
-    order_columns = [
-        "phi",
-        "psi6",
-        "psi6_err",
-        "gamma_m",
-        "gamma_m_err",
-        "g_contact",
-        "g_contact_err",
-        "frac_a",
-        "frac_a_err",
-        "frac_b",
-        "frac_b_err",
-        "frac_c",
-        "frac_c_err",
-    ]
-    movie_metrics = pd.DataFrame([movie])[order_columns + sorted(set(movie) - set(order_columns))]
-    psi6 = np.concatenate(psi6_all) if psi6_all else np.zeros(0, complex)
-    cells = pd.DataFrame(
-        {
-            "frame": np.concatenate(frame_all) if frame_all else np.zeros(0, np.int64),
-            "particle": np.concatenate(particle_all).astype(np.int64) if particle_all else np.zeros(0, np.int64),
-            "zeta": zetas,
-            "neighbours": np.concatenate(neighbours_all) if neighbours_all else np.zeros(0, np.int64),
-            "psi6_abs": np.abs(psi6),
-            "psi6_arg": np.angle(psi6),
-        }
-    )
-    return MovieResult(frame_metrics, movie_metrics, gofr, zeta_hist, cells, masked)
+    movie_metrics = pd.DataFrame([movie])[list(MOVIE_COLUMNS) + sorted(set(movie) - set(MOVIE_COLUMNS))]
+    attrs = {"diameter_px": float(diameter_px), "frame_px": [float(width), float(height)]}
+    if phi is not None:
+        attrs["phi"] = float(phi)
+    return MovieResult(frame_metrics, movie_metrics, gofr, zeta_hist, cells, frames.masked, config, attrs)
+
+
+def _zeta_histogram(zetas: np.ndarray, config: MetricsConfig) -> pd.DataFrame:
+    """P(ζ) of every kept cell, normalized over all of them (those beyond ``zeta_max`` included)."""
+    zeta_edges = np.arange(1.0, config.zeta_max + 0.5 * config.zeta_bin, config.zeta_bin)
+    density = np.histogram(zetas, bins=zeta_edges, density=False)[0].astype(np.float64)
+    if density.sum() > 0:
+        density /= len(zetas) * config.zeta_bin
+    return pd.DataFrame({"zeta": 0.5 * (zeta_edges[1:] + zeta_edges[:-1]), "p": density})
+
+
+def _movie_row(
+    frame_metrics: pd.DataFrame, frames: _Frames, g_mean: np.ndarray, bond_length: float, phi: float | None
+) -> dict[str, float]:
+    """The per-frame measures' means and correlated errors (:func:`correlated_error`), g(D) of the mean g(r), and
+    Henderson's contact value at ``phi``."""
+    movie = {"phi": float(phi) if phi is not None else np.nan}
+    for name in ("psi6", "frac_a", "frac_b", "frac_c"):
+        movie[name] = float(np.nanmean(frame_metrics[name])) if frame_metrics[name].notna().any() else np.nan
+        movie[f"{name}_err"] = correlated_error(frame_metrics[name].to_numpy())
+    movie["g_contact"] = float(frames.contact @ g_mean)
+    movie["g_contact_err"] = correlated_error(frame_metrics.g_contact.to_numpy())
+    movie["g_contact_henderson"] = henderson_contact(phi) if phi is not None else np.nan
+    return movie

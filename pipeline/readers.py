@@ -130,10 +130,21 @@ class MovieReader(ABC):
         return stop - self.selection.start
 
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
+        return self.read(self.selection.start, self.selection.stop or self.frame_count)
+
+    def read(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
+        """``(index, frame)`` for the frames ``start`` ≤ index < ``stop`` of the file, cut to the selected region; a
+        reader may be read any number of times."""
         rows = slice(*self.selection.rows) if self.selection.rows else slice(None)
         columns = slice(*self.selection.columns) if self.selection.columns else slice(None)
-        for index, frame in self._frames(self.selection.start, self.selection.stop or self.frame_count):
+        for index, frame in self._frames(start, stop):
             yield index, frame[rows, columns]
+
+    def first_frame(self) -> np.ndarray:
+        """The first selected frame (the one every estimate of the movie's spheres starts from)."""
+        for _, frame in self.read(self.selection.start, self.selection.start + 1):
+            return frame
+        raise MovieBroken(self.path, self.selection.start, "the frame cannot be read")
 
     @abstractmethod
     def _frames(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
@@ -438,6 +449,67 @@ class _FolderReader(MovieReader):
             yield index, frame
 
 
+class ArrayMovie(MovieReader):
+    """Frames held in memory (a 3-D array, frames × height × width, or a sequence of 2-D arrays of one shape and
+    type) behind the reader interface, so that every stage treats them as it treats a movie file.
+
+    Parameters
+    ----------
+    frames
+        The frames; an iterator is read into a list once.
+    fps
+        The frame rate, if known (the search range of linking follows from it).
+    name
+        How errors name the frames.
+
+    Examples
+    --------
+    >>> movie = ArrayMovie(np.zeros((3, 8, 8), np.uint8), fps=840.0)
+    >>> len(movie), movie.shape, movie.attrs
+    (3, (8, 8), {'fps': 840.0})
+    """
+
+    def __init__(self, frames, fps: float | None = None, name: str = "the frames given") -> None:
+        stack = frames if isinstance(frames, np.ndarray) else list(frames)
+        if not len(stack):
+            raise InputError(name, "holds no frames")
+        first = np.asarray(stack[0])
+        if first.ndim != 2:
+            raise InputError(name, f"frames must be 2-D grey images, not arrays of shape {first.shape}")
+        self._stack = stack
+        super().__init__(Path(name), len(stack), first.shape, first.dtype, False)
+        if fps:
+            self.attrs["fps"] = float(fps)
+
+    def _frames(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
+        for index in range(start, stop):
+            frame = np.asarray(self._stack[index])
+            if frame.shape != self.full_shape or frame.dtype != self.dtype:
+                raise MovieBroken(self.path, index, f"frame {index} is {frame.dtype} {frame.shape}, not like frame 0")
+            yield index, frame
+
+
+def movie_of(source, selection: Selection | None = None) -> MovieReader:
+    """A reader for a movie file or folder (:func:`open_movie`), a reader already open (with ``selection`` applied),
+    or frames in memory (:class:`ArrayMovie`)."""
+    if isinstance(source, MovieReader):
+        return source.select(selection) if selection is not None else source
+    if isinstance(source, (str, os.PathLike)):
+        return open_movie(source, selection)
+    return check_pixels(ArrayMovie(source)).select(selection or Selection())
+
+
+def check_pixels(reader: MovieReader) -> MovieReader:
+    """The reader, if its frames are of a pixel type grainpipe reads (:data:`PIXEL_TYPES`); else it is closed and an
+    error names the file."""
+    if reader.dtype not in PIXEL_TYPES:
+        reader.close()
+        raise InputError(
+            reader.path, f"holds {reader.dtype} pixels; frames must be 8- or 16-bit unsigned integers or floating point"
+        )
+    return reader
+
+
 def open_movie(path: str | os.PathLike[str], selection: Selection | None = None) -> MovieReader:
     """Open a movie for streaming; see the module's docstring for the formats.
 
@@ -469,9 +541,4 @@ def open_movie(path: str | os.PathLike[str], selection: Selection | None = None)
     if reader.frame_count == 0:
         reader.close()
         raise InputError(path, "holds no frames")
-    if reader.dtype not in PIXEL_TYPES:
-        reader.close()
-        raise InputError(
-            path, f"holds {reader.dtype} pixels; frames must be 8- or 16-bit unsigned integers or floating point"
-        )
-    return reader.select(selection or Selection())
+    return check_pixels(reader).select(selection or Selection())

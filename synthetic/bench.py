@@ -47,11 +47,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from pipeline.cli import Command
-from pipeline.config import build, read_toml
+from pipeline.command import Command
+from pipeline.config import build, defaults_folder, read_toml
 from pipeline.detect import DetectConfig, make_locator, method_for_look
 from pipeline.errors import InputError
-from pipeline.link import Tracker
+from pipeline.link import LinkConfig, Linking, Tracker, frames_of
 from pipeline.metrics import MetricsConfig, Window, measure, voronoi_cells
 from pipeline.parallel import default_workers, ordered_map
 from pipeline.particle_model import build_templates, draw_sphere
@@ -62,7 +62,7 @@ from synthetic.scene import Scene, load_scene
 from synthetic.simulate import DrivenLayer, pair_overlaps, simulate, start_layer
 from synthetic.validate import figures, match
 
-SCENES = Path(__file__).resolve().parents[1] / "configs" / "scenes"
+SCENES = defaults_folder() / "scenes"
 
 
 def dense_layer(scene: Scene, settle_frames: int = 20) -> DrivenLayer:
@@ -312,14 +312,11 @@ def tile(table: pd.DataFrame, copies: int, spacing: float) -> pd.DataFrame:
 
 
 def link_with_tracker(table: pd.DataFrame, search_range: float, memory: int) -> np.ndarray:
-    """Particle ids of :class:`pipeline.link.Tracker` for every row of a table sorted by frame."""
-    tracker = Tracker(search_range=search_range, memory=memory)
-    frame = table.frame.to_numpy()
-    xy = table[["x", "y"]].to_numpy()
-    bounds = np.flatnonzero(np.diff(frame)) + 1
-    return np.concatenate(
-        [tracker.link(int(frame[part[0]]), xy[part]) for part in np.split(np.arange(len(frame)), bounds)]
-    )
+    """Particle ids that ``grainpipe link`` gives every row of a table sorted by frame (:class:`pipeline.link.Linking`,
+    the prediction on)."""
+    config = LinkConfig(max_speed_diameters_per_s=1.0, search_range_px=search_range, memory=memory, predict=True)
+    linking = Linking(Tracker(search_range=search_range, memory=memory), config, "bench")
+    return np.concatenate([chunk.particle.to_numpy() for chunk in linking.chunks(frames_of(table))])
 
 
 def correct_fraction(table: pd.DataFrame, ids: np.ndarray) -> float:
@@ -667,7 +664,7 @@ def _run_bench(args: argparse.Namespace) -> int:
         if getattr(args, name) < 1:
             raise InputError(f"--{name}", "must be at least 1")
     if args.what == "render":
-        report = bench_render(args.repeats, args.frames, args.config, args.overrides)
+        report = bench_render(args.repeats, args.frames)
     elif args.what == "detect":
         report = bench_detect(args.repeats, args.frames)
     elif args.what == "link":
@@ -675,7 +672,7 @@ def _run_bench(args: argparse.Namespace) -> int:
     elif args.what == "metrics":
         report = bench_metrics(args.repeats, args.frames)
     else:
-        report = bench_simulate(args.repeats, args.steps, args.frames, args.config, args.overrides)
+        report = bench_simulate(args.repeats, args.steps, args.frames)
     print(report, end="")
     if args.output:
         Path(args.output).write_text(report, encoding="utf-8")
@@ -687,4 +684,5 @@ BENCH = Command(
     "measure what accuracy costs in time (medians, as ratios to an anchor timed in the same run)",
     _add_bench_arguments,
     _run_bench,
+    takes_config=False,
 )

@@ -7,14 +7,14 @@ import argparse
 import functools
 import time
 
-from pipeline.cli import Command, output_path
+from pipeline.command import Command, output_path
 from pipeline.config import build, merge, parse_overrides, parse_toml, read_toml, to_mapping
 from pipeline.errors import InputError
 from pipeline.progress import progress
 from pipeline.store import CONFIG_ATTR_PREFIX, RunFile, file_fingerprint, open_run, write_stage
 from synthetic.movie import AVI_CODECS, MovieWriter, check_movie_target
 from synthetic.render import Camera, render_movie
-from synthetic.scene import Scene, load_scene
+from synthetic.scene import Scene, load_scene, scene_path
 from synthetic.simulate import NotSteadyError, simulate
 
 FIXED_BY_SIMULATION = (
@@ -32,7 +32,9 @@ FIXED_BY_SIMULATION = (
 
 
 def _add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("scene", metavar="SCENE.toml", help="scene file, e.g. configs/scenes/small.toml")
+    parser.add_argument(
+        "scene", metavar="SCENE.toml", help="scene file, or the name of a scene shipped with grainpipe (paper, small)"
+    )
     parser.add_argument("-o", "--output", required=True, metavar="TRUTH.h5", help="run file to write")
     parser.add_argument("--phi", type=float, help="filling fraction φ = N (D/2R)² (overrides particles.phi)")
     parser.add_argument("--frames", type=int, help="frames to record (overrides run.frames)")
@@ -54,7 +56,7 @@ def _run_simulate(args: argparse.Namespace) -> int:
         result = simulate(scene, progress=functools.partial(progress, quiet=args.quiet))
     except NotSteadyError as error:
         raise InputError(args.scene, str(error)) from None
-    attrs = {**result.attrs, **file_fingerprint(args.scene), "scene_name": scene.name}
+    attrs = {**result.attrs, **file_fingerprint(scene_path(args.scene)), "scene_name": scene.name}
     write_stage(target, "truth", {"truth": result.truth}, attrs=attrs, config_toml=scene.to_toml())
     if not args.quiet:
         elapsed = time.perf_counter() - started

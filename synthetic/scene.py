@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from pipeline.config import bounded, build, merge, parse_overrides, read_toml, to_mapping, to_toml
+from pipeline.config import bounded, build, defaults_folder, merge, parse_overrides, read_toml, to_mapping, to_toml
 
 STANDARD_GRAVITY_MM_S2 = 9806.65
 DENSEST_PACKING = math.pi / (2.0 * math.sqrt(3.0))
@@ -283,6 +283,20 @@ class Scene:
         return to_toml(to_mapping(self))
 
 
+def scene_path(path: str | os.PathLike[str]) -> Path:
+    """A scene file: ``path`` itself, or, where no such file exists, the scene of that name shipped with grainpipe
+    (``small`` or ``small.toml`` is ``configs/scenes/small.toml``), so that an installed grainpipe runs its scenes
+    from any folder."""
+    path = Path(path)
+    if path.exists():
+        return path
+    shipped = defaults_folder() / "scenes" / path.name
+    for candidate in (shipped, shipped.with_name(shipped.name + ".toml")):
+        if path.parent == Path(".") and candidate.is_file():
+            return candidate
+    return path
+
+
 def scene_mapping(
     path: str | os.PathLike[str],
     config: str | os.PathLike[str] | None = None,
@@ -290,7 +304,7 @@ def scene_mapping(
     extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The scene's TOML mapping: the file, then ``config`` merged on top, then ``extra``, then ``--set`` overrides."""
-    data = read_toml(path)
+    data = read_toml(scene_path(path))
     if config is not None:
         data = merge(data, read_toml(config))
     if extra:

@@ -31,9 +31,8 @@ import pandas as pd
 from scipy.spatial import cKDTree
 from scipy.stats import chisquare
 
-from pipeline.cli import Command
-from pipeline.commands import METRICS_DEFAULTS
-from pipeline.config import build, parse_toml, read_toml
+from pipeline.command import Command
+from pipeline.config import build, parse_toml, stage_settings
 from pipeline.errors import InputError
 from pipeline.metrics import MetricsConfig, MovieResult, Window, measure
 from pipeline.store import open_run
@@ -175,7 +174,7 @@ def _metrics_config(run) -> MetricsConfig:
     recorded = run.config("metrics")
     if recorded is not None:
         return build(MetricsConfig, parse_toml(recorded, run.path), source=run.path)
-    return build(MetricsConfig, read_toml(METRICS_DEFAULTS), source=METRICS_DEFAULTS)
+    return build(MetricsConfig, stage_settings("metrics"), source="metrics.toml")
 
 
 def _add_validate_arguments(parser: argparse.ArgumentParser) -> None:

@@ -13,6 +13,7 @@ from scipy.spatial import cKDTree
 from pipeline.cli import main
 from pipeline.config import build, read_toml
 from pipeline.detect import COLUMNS, DetectConfig, estimate_diameter, estimated_diameter, make_locator
+from pipeline.detect.frame_ops import levels
 from pipeline.store import open_run
 from synthetic.render import Camera, FrameInput, frame_inputs
 from synthetic.simulate import simulate
@@ -203,7 +204,7 @@ def test_the_accurate_method_starts_the_spheres_its_model_lacks_where_they_are()
     )
     image = _render(FrameInput(xs, ys, np.zeros(3), np.zeros(3), zs), "effects.out_of_plane=true")
     locator = make_locator(config(method="accurate", diameter_px=d))
-    plate, top = locator.levels(image.astype(np.float32))
+    plate, top = levels(image.astype(np.float32))
     found = np.column_stack(locator.missing(image.astype(np.float32), plate, top, xs[:1], ys[:1], np.array([top])))
     assert len(found) == 2
     assert np.hypot(*(found[np.argmin(found[:, 0])] - [xs[2], ys[2]])) < 2.0

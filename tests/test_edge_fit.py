@@ -9,18 +9,11 @@ import pytest
 from scipy.spatial import cKDTree
 
 from pipeline.cli import main
-from pipeline.detect import FastLocator, FlatFielded, estimate_illumination, estimate_plate, make_locator
-from pipeline.edge_fit import (
-    TABLE_STEP_PX2,
-    TRANSMITTANCE_REACH_PX,
-    bottom_first,
-    levels,
-    neighbours,
-    opacity_tables,
-    shrink,
-    shrink_factor,
-    uncovered_starts,
-)
+from pipeline.detect import FlatFielded, estimate_illumination, estimate_plate, make_locator
+from pipeline.detect.edge_fit import FastLocator
+from pipeline.detect.edge_model import bottom_first, opacity_tables
+from pipeline.detect.frame_ops import TABLE_STEP_PX2, TRANSMITTANCE_REACH_PX, levels, neighbours, shrink, shrink_factor
+from pipeline.detect.hidden import uncovered_starts
 from synthetic.render import Camera, FrameInput, frame_inputs
 from synthetic.simulate import simulate
 from tests.conftest import small_scene

@@ -145,9 +145,9 @@ def test_cli_links_a_run_file_and_a_csv_table_alike(tmp_path):
 
 
 def test_tracks_are_written_chunk_by_chunk(tmp_path, monkeypatch):
-    import pipeline.commands
+    import pipeline.link
 
-    monkeypatch.setattr(pipeline.commands, "ROWS_PER_CHUNK", 7)
+    monkeypatch.setattr(pipeline.link, "ROWS_PER_CHUNK", 7)
     table = pd.DataFrame({"frame": np.repeat(np.arange(40), 3), "x": np.tile([0.0, 50.0, 100.0], 40), "y": 1.0})
     run = _run_with_detections(tmp_path / "run.h5", table)
     assert main(["link", str(run), "--quiet", "--search-range", "5"]) == 0

@@ -17,7 +17,8 @@ from pipeline.detect import (
     make_locator,
     method_for_look,
 )
-from pipeline.profile_fit import estimate_outline_diameter, measure_profile, spacing_px
+from pipeline.detect.diameter import estimate_outline_diameter, spacing_px
+from pipeline.detect.profile_fit import measure_profile
 from pipeline.store import open_run
 from synthetic.render import Camera, FrameInput, frame_inputs
 from synthetic.simulate import simulate

@@ -7,15 +7,8 @@ import pytest
 from scipy.spatial import cKDTree
 
 from pipeline.cli import main
-from pipeline.detect import (
-    COLUMNS,
-    DISK_LOOK_MIN_BRIGHT,
-    DISK_MODEL_MAX_UNEXPLAINED,
-    bright_share,
-    estimate_diameter,
-    make_locator,
-    unexplained_ratio,
-)
+from pipeline.detect import COLUMNS, bright_share, estimate_diameter, make_locator, unexplained_ratio
+from pipeline.detect.look import DISK_LOOK_MIN_BRIGHT, DISK_MODEL_MAX_UNEXPLAINED
 from pipeline.store import open_run
 from synthetic.render import Camera, FrameInput
 from tests.conftest import small_scene

@@ -10,7 +10,7 @@ sphere is fitted alone, on its disk of radius R − m, with m = :data:`FIT_MARGI
    the pixels of each sphere's Voronoi cell in bins of :data:`PROFILE_BIN_PX` of their distance from its centre,
    lightly smoothed (Savitzky–Golay) — the pixel-averaged image of the mean sphere, as the camera samples it. The
    centres are then fitted with it and the profile measured again about them (:data:`PROFILE_ROUNDS` in all).
-2. **Candidates** (:meth:`ProfileFitLocator.candidates`): maxima of the frame shrunk as for the fast method (D/s ≈
+2. **Candidates** (:meth:`ProfileLocator.candidates`): maxima of the frame shrunk as for the fast method (D/s ≈
    10 px) and correlated with the profile's matched filter (the profile within the fitted disk, less its mean).
 3. **Fit.** Gauss–Newton steps on the centre c, gain b and offset a of μ(p) = a + b T(|p − c|), T the profile
    (tabulated in r²), over the pixels within R − m of the centre and not within R + m of another (where
@@ -35,25 +35,34 @@ from dataclasses import dataclass
 import cv2
 import numba
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
 from scipy.signal import savgol_filter
 
-from pipeline.edge_fit import levels, neighbours, peaks, percentiles, separation_kernel, shrink, shrink_factor
-from pipeline.symmetry import TOP_PERCENTILE, SymmetryLocator, centre_rows
+from pipeline.detect.config import DetectConfig
+from pipeline.detect.frame_ops import levels, neighbours, peaks, percentiles, separation_kernel, shrink, shrink_factor
+from pipeline.detect.locator import DETECTION_COLUMNS, Locator
+from pipeline.detect.symmetry import TOP_PERCENTILE, SymmetryLocator, centre_rows
 
 PROFILE_BIN_PX = 0.1
 """Width of the profile's bins in r (px)."""
+
 PROFILE_SMOOTHING_PX = 0.5
 """Window of the Savitzky–Golay smoothing of the binned profile (quadratic), px: well under the 1.5-px features
 of a highlight, enough to average the bins' noise (a few hundred pixels each)."""
+
 PROFILE_REACH_PX = 3.0
 """The profile is measured out to R + this (beyond the fitted disk, for a centre a step away)."""
+
 PROFILE_ROUNDS = 2
+
 TABLE_STEP_PX2 = 0.25
+
 FIT_MARGIN_EDGE_WIDTHS = 2.0
 """m / w: a touching neighbour's tanh edge has fallen to 2 % of its contrast at R − 2w."""
+
 FIT_STEPS = 3
+
 COARSE_STRIDE = 3
+
 MIN_PIXELS = 12
 
 
@@ -240,7 +249,7 @@ def fit_profiles(image, xs, ys, table, slope, region, steps, plate, cover, start
     return ep, mass
 
 
-def _profile_about(
+def profile_about(
     frame: np.ndarray,
     xs: np.ndarray,
     ys: np.ndarray,
@@ -285,7 +294,7 @@ def measure_profile(
     reach = radius + PROFILE_REACH_PX
     profile = None
     for round_index in range(PROFILE_ROUNDS):
-        profile = _profile_about(image, xs, ys, reach)
+        profile = profile_about(image, xs, ys, reach)
         if profile is None or round_index == PROFILE_ROUNDS - 1:
             break
         table, slope = profile.tables()
@@ -299,145 +308,48 @@ def measure_profile(
     return profile
 
 
-SPACING_TO_DIAMETER = 1.1
-"""A first D from the spheres' typical spacing (:func:`spacing_px`), which exceeded D by 3–27 % on the paper window's
-movies at φ = 0.5–0.8 (in and out of the plane, disk and specular looks)."""
-OUTLINE_CONTRAST = 0.1
-"""The outline is the outermost edge of the profile across which it changes by this fraction of its range."""
-OUTLINE_SMOOTHING_PX = 0.5
-"""σ of the Gaussian smoothing of |T′| before its maxima are looked for (a tanh edge of w = 1.5 px keeps one)."""
-OUTLINE_MIN_PIXELS = 20
-OUTLINE_GUARD_PX = 4.0
-"""The outline's profile takes only pixels this much nearer to the sphere than to any other: beyond R, the edge of a
-neighbour in contact would otherwise brighten (or darken) the profile and move the outline out by 0.3 px."""
-OUTLINE_ROUNDS = 2
-OUTLINE_MAX_SPACINGS = 1.25
-"""An outline wider than this many spacings is not the spheres' (projections overlap down to 0.8 D, so D is at most
-1.25 times their spacing): where the centres miss spheres (dim ones in a vignetted corner), their light joins their
-neighbours' cells and shows an edge further out — 60–64 px on the paper window under uneven light, at a spacing of
-45.8 px."""
-
-
-def spacing_px(frame: np.ndarray) -> float | None:
-    """The spheres' typical centre-to-centre distance in ``frame`` (px): the highest maximum, beyond its first
-    minimum, of the frame's autocorrelation averaged over directions (each lag normalized by its overlap, lags up to
-    a third of the frame's shorter side) — the nearest neighbours' ring; None where it has none."""
-    image = np.asarray(frame, dtype=np.float64)
-    image = image - image.mean()
-    height, width = image.shape
-    spectrum = np.fft.rfft2(image, s=(2 * height, 2 * width))
-    correlation = np.fft.irfft2(spectrum * np.conj(spectrum), s=(2 * height, 2 * width))
-    most = min(height, width) // 3
-    lags_y = np.arange(0, most + 1)
-    lags_x = np.arange(-most, most + 1)
-    block = correlation[np.ix_(lags_y, lags_x % (2 * width))]
-    overlap = (height - lags_y)[:, None] * (width - np.abs(lags_x))[None, :]
-    distance = np.rint(np.hypot(lags_y[:, None], lags_x[None, :])).astype(np.int64)
-    inside = distance <= most
-    averaged = np.bincount(distance[inside], (block / overlap)[inside]) / np.bincount(distance[inside])
-    slope = np.diff(averaged)
-    minima = np.flatnonzero((slope[:-1] < 0) & (slope[1:] >= 0)) + 1
-    if not len(minima) or not averaged[0] > 0:
-        return None
-    maxima = np.flatnonzero((slope[minima[0] : -1] > 0) & (slope[minima[0] + 1 :] <= 0)) + minima[0] + 1
-    if not len(maxima):
-        return None
-    peak = int(maxima[np.argmax(averaged[maxima])])
-    # Parabola through the maximum and its neighbours.
-    left, middle, right = averaged[peak - 1 : peak + 2]
-    curvature = left - 2.0 * middle + right
-    return float(peak + (0.5 * (left - right) / curvature if curvature < 0 else 0.0))
-
-
-def outline_radius(profile: RadialProfile) -> float | None:
-    """The radius of the spheres' outline (px) from their profile measured out beyond it (where, beyond the outline,
-    every pixel shows the plate): the outermost local maximum of |T′| (smoothed, :data:`OUTLINE_SMOOTHING_PX`) across
-    which T changes, from 2 px inside to 2 px outside, by more than :data:`OUTLINE_CONTRAST` of its whole range,
-    with a parabola through it and its neighbours — whatever the look, a bright disk's edge or a dark rim against
-    the plate. None if that edge lies within 2 px of the profile's end (the plate beyond it not seen)."""
-    r, brightness = profile.r_px, profile.brightness
-    steepness = gaussian_filter1d(np.abs(np.gradient(brightness, r)), OUTLINE_SMOOTHING_PX / PROFILE_BIN_PX)
-    inner = steepness[1:-1]
-    peaks = np.flatnonzero((inner >= steepness[:-2]) & (inner > steepness[2:])) + 1
-    step = np.abs(np.interp(r[peaks] + 2.0, r, brightness) - np.interp(r[peaks] - 2.0, r, brightness))
-    edges = peaks[step > OUTLINE_CONTRAST * (brightness.max() - brightness.min())]
-    if not len(edges) or r[edges[-1]] > r[-1] - 2.0:
-        return None
-    k = int(edges[-1])
-    left, middle, right = steepness[k - 1 : k + 2]
-    curvature = left - 2.0 * middle + right
-    shift = 0.5 * (left - right) / curvature if curvature < 0 else 0.0
-    return float(r[k] + shift * (r[k + 1] - r[k]))
-
-
-def estimate_outline_diameter(frame: np.ndarray, separation_diameters: float, threshold: float) -> float | None:
-    """D in px from the outline of the spheres' mean image, for looks other than a bright disk: a first D from
-    their spacing (:func:`spacing_px` / :data:`SPACING_TO_DIAMETER`), then :data:`OUTLINE_ROUNDS` times the
-    radial-symmetry centres for that D (:class:`pipeline.symmetry.SymmetryLocator`), their profile out to 0.75 ×
-    the spacing, and D = 2 × its :func:`outline_radius`. None where the frame shows no spacing or no outline, or one
-    wider than :data:`OUTLINE_MAX_SPACINGS` spacings."""
-    spacing = spacing_px(frame)
-    if spacing is None:
-        return None
-    diameter = spacing / SPACING_TO_DIAMETER
-    image = np.ascontiguousarray(frame, dtype=np.float64)
-    for _ in range(OUTLINE_ROUNDS):
-        if not diameter > 4:
-            return None
-        found = SymmetryLocator("radial-symmetry", diameter, separation_diameters, threshold).locate_array(image)
-        if len(found) < 2:
-            return None
-        # Only spheres whose reach no sphere cut by the frame's edge enters (such a sphere may not be found, and its
-        # pixels would join their cells).
-        reach = 0.75 * spacing
-        margin = reach + diameter
-        height, width = image.shape
-        x, y = found[:, 0], found[:, 1]
-        clear = (x >= margin) & (x <= width - 1 - margin) & (y >= margin) & (y <= height - 1 - margin)
-        if not clear.any():
-            return None
-        profile = _profile_about(image, x.copy(), y.copy(), reach, OUTLINE_MIN_PIXELS, clear, OUTLINE_GUARD_PX)
-        radius = outline_radius(profile) if profile is not None else None
-        if radius is None or 2.0 * radius > OUTLINE_MAX_SPACINGS * spacing:
-            return None
-        diameter = 2.0 * radius
-    return diameter
-
-
-class ProfileFitLocator:
+class ProfileLocator(Locator):
     """The profile method (module docstring) for the frames of one movie whose spheres look like ``profile``.
 
     Parameters
     ----------
-    diameter_px
-        D, px.
-    separation_diameters, threshold
-        Candidate search (:meth:`candidates`).
-    edge_width_px
-        w of the spheres' outline, px: the fit stays :data:`FIT_MARGIN_EDGE_WIDTHS` w inside R.
+    config
+        The detection parameters: D, the candidate search (``separation_diameters``, ``threshold``) and w of the
+        spheres' outline (``edge_width_px``: the fit stays :data:`FIT_MARGIN_EDGE_WIDTHS` w inside R).
     profile
-        The spheres' mean image (:func:`measure_profile`).
+        The spheres' mean image (:func:`measure_profile`, or :meth:`measured_on` a first frame).
     """
 
-    def __init__(
-        self,
-        diameter_px: float,
-        separation_diameters: float,
-        threshold: float,
-        edge_width_px: float,
-        profile: RadialProfile,
-        steps: int = FIT_STEPS,
-    ) -> None:
-        self.radius = 0.5 * diameter_px
-        self.factor = shrink_factor(diameter_px)
-        self.separation = separation_diameters * diameter_px / self.factor
+    def __init__(self, config: DetectConfig, profile: RadialProfile, steps: int = FIT_STEPS) -> None:
+        super().__init__(config)
+        self.radius = 0.5 * config.diameter_px
+        self.factor = shrink_factor(config.diameter_px)
+        self.separation = config.separation_diameters * config.diameter_px / self.factor
         self.dilation = separation_kernel(max(1, round(0.5 * self.separation)))
-        self.threshold = threshold
-        self.region = max(self.radius - FIT_MARGIN_EDGE_WIDTHS * edge_width_px, 1.0)
+        self.threshold = config.threshold
+        self.region = max(self.radius - FIT_MARGIN_EDGE_WIDTHS * config.edge_width_px, 1.0)
         self.profile = profile
         self.table, self.slope = profile.tables()
         self.matched = self._matched_kernel()
         self.steps = steps
+
+    @classmethod
+    def measured_on(cls, frame: np.ndarray | None, config: DetectConfig) -> ProfileLocator:
+        """The profile method with the spheres' profile measured on ``frame`` (a movie's first).
+
+        Raises
+        ------
+        ValueError
+            Without a frame, or when it holds no sphere to measure the profile on.
+        """
+        if frame is None:
+            raise ValueError("the profile method measures the spheres' profile on a first frame; none was given")
+        profile = measure_profile(
+            frame, config.diameter_px, config.separation_diameters, config.threshold, config.edge_width_px
+        )
+        if profile is None:
+            raise ValueError("no spheres to measure their profile on")
+        return cls(config, profile)
 
     def _matched_kernel(self) -> np.ndarray:
         """The profile within the fitted disk, shrunk like the frame about a shrunk pixel's centre, less its mean
@@ -475,7 +387,7 @@ class ProfileFitLocator:
         """Every sphere of one grey frame as rows (x, y, mass, size, ecc, signal, ep); all finite."""
         found = self.candidates(frame)
         if found is None or not len(found[0]):
-            return np.zeros((0, 7))
+            return np.zeros((0, DETECTION_COLUMNS))
         start_x, start_y, plate = found
         x, y = start_x.copy(), start_y.copy()
         # Only overlapping projections are closer than 2R; their shared pixels are left out of both fits.
@@ -485,15 +397,3 @@ class ProfileFitLocator:
             frame, x, y, self.table, self.slope, self.region, self.steps, plate, cover, starts, near
         )
         return centre_rows(frame, x, y, start_x, start_y, mass, ep, plate, self.radius)
-
-
-__all__ = [
-    "ProfileFitLocator",
-    "RadialProfile",
-    "estimate_outline_diameter",
-    "fit_profiles",
-    "measure_profile",
-    "outline_radius",
-    "radial_sums",
-    "spacing_px",
-]

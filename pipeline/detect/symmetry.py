@@ -32,7 +32,8 @@ import cv2
 import numba
 import numpy as np
 
-from pipeline.edge_fit import (
+from pipeline.detect.config import DetectConfig
+from pipeline.detect.frame_ops import (
     disc_mean,
     drop_duplicates,
     levels,
@@ -44,15 +45,22 @@ from pipeline.edge_fit import (
     shrink,
     shrink_factor,
 )
+from pipeline.detect.locator import DETECTION_COLUMNS, MIN_DIAMETER_PX, Locator
 
 MASK_MARGIN_PX = 2.0
 """Both estimators look at the pixels within R + this of the centre."""
+
 CENTROID_TOLERANCE_PX = 1e-3
+
 CENTROID_ITERATIONS = 20
+
 SYMMETRY_ROUNDS = 3
+
 PATCH_SLACK_PX = 5.0
 """How far a radial-symmetry centre may move from where its pass began (the patch reaches this beyond the mask)."""
+
 PROFILE_BIN_PX = 0.5
+
 TOP_PERCENTILE = 99.9
 """The smoothed frame's level taken as the spheres' peak, for the candidates' threshold."""
 
@@ -364,23 +372,23 @@ def centre_rows(image, x, y, start_x, start_y, mass, ep, plate, radius):  # prag
     kept = np.flatnonzero(keep)
     plates = np.full(kept.shape[0], plate)
     size, ecc = moments(image, x[kept], y[kept], plates, radius)
-    table = np.empty((kept.shape[0], 7))
+    table = np.empty((kept.shape[0], DETECTION_COLUMNS))
     rows = 0
     for j in range(kept.shape[0]):
         m = kept[j]
         signal = disc_mean(image, x[m], y[m], 0.5 * radius) - plate
         row = (x[m], y[m], mass[m], size[j], ecc[j], signal, ep[m])
         finite = True
-        for k in range(7):
+        for k in range(DETECTION_COLUMNS):
             finite = finite and np.isfinite(row[k])
         if finite:
-            for k in range(7):
+            for k in range(DETECTION_COLUMNS):
                 table[rows, k] = row[k]
             rows += 1
     return table[:rows]
 
 
-class SymmetryLocator:
+class SymmetryLocator(Locator):
     """The ``centroid`` or ``radial-symmetry`` method (module docstring) for frames of one movie.
 
     Candidates are the local maxima of the frame shrunk as for the fast method (D/s ≈ 10 px) and smoothed with a
@@ -402,6 +410,8 @@ class SymmetryLocator:
     def __init__(self, method: str, diameter_px: float, separation_diameters: float, threshold: float) -> None:
         if method not in ("centroid", "radial-symmetry"):
             raise ValueError(f"unknown model-free method {method!r}")
+        if not diameter_px > MIN_DIAMETER_PX:
+            raise ValueError(f"a locator needs D in px, not {diameter_px}")
         self.method = method
         self.radius = 0.5 * diameter_px
         self.factor = shrink_factor(diameter_px)
@@ -409,6 +419,15 @@ class SymmetryLocator:
         self.separation = separation_diameters * diameter_px / self.factor
         self.kernel = separation_kernel(max(1, round(0.5 * self.separation)))
         self.threshold = threshold
+        self.config: DetectConfig | None = None
+
+    @classmethod
+    def from_config(cls, config: DetectConfig) -> SymmetryLocator:
+        """The method ``config.method`` (``centroid`` or ``radial-symmetry``) with the configuration's D, separation
+        and threshold."""
+        locator = cls(config.method, config.diameter_px, config.separation_diameters, config.threshold)
+        locator.config = config
+        return locator
 
     def candidates(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
         """Candidate centres (x, y) and the plate level (the shrunk frame's 5th percentile); None for a uniform
@@ -429,10 +448,10 @@ class SymmetryLocator:
         """Every sphere of one grey frame as rows (x, y, mass, size, ecc, signal, ep); all finite."""
         found = self.candidates(frame)
         if found is None:
-            return np.zeros((0, 7))
+            return np.zeros((0, DETECTION_COLUMNS))
         start_x, start_y, plate = found
         if not len(start_x):
-            return np.zeros((0, 7))
+            return np.zeros((0, DETECTION_COLUMNS))
         starts, near = neighbours(start_x, start_y, 2.0 * (self.radius + MASK_MARGIN_PX))
         # Twice: the second time from the first's centres, with the Voronoi cells drawn about them.
         x, y = start_x.copy(), start_y.copy()
@@ -446,6 +465,3 @@ class SymmetryLocator:
                 ep = radial_symmetry(frame, x, y, self.radius, others_x, others_y, starts, near, final)
         mass = window_mass(frame, x, y, plate, self.radius, starts, near)
         return centre_rows(frame, x, y, start_x, start_y, mass, ep, plate, self.radius)
-
-
-__all__ = ["SymmetryLocator", "centre_rows", "iterative_centroid", "profile_noise", "radial_symmetry", "window_mass"]

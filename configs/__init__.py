@@ -1,0 +1,1 @@
+"""The configuration defaults shipped with grainpipe: stage parameters, scenes and sweeps (TOML)."""

@@ -1,0 +1,185 @@
+"""The sphere diameter D in px of a movie whose D is not known: the bright-disk fit, and the outline of the spheres'
+mean image for looks the disk fit misreads.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from scipy.ndimage import gaussian_filter1d
+
+from pipeline.detect.config import DetectConfig
+from pipeline.detect.frame_ops import levels
+from pipeline.detect.joint_fit import quick_misfit
+from pipeline.detect.profile_fit import PROFILE_BIN_PX, RadialProfile, profile_about
+from pipeline.detect.symmetry import SymmetryLocator
+
+
+def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: float = 0.02) -> float:
+    """The sphere diameter D in px that fits one frame best, for movies whose D is not known.
+
+    A first guess is twice the median of the local maxima of the distance transform of the frame thresholded halfway
+    between plate and spheres (the inscribed radius of each disk, whether or not it touches others; a few per cent
+    low). Then D is the minimum of the fit's mean squared residual
+    (:meth:`pipeline.detect.joint_fit.JointFitLocator.misfit`) over [0.9, 1.25] × that guess, by Brent's bounded
+    search (:func:`scipy.optimize.minimize_scalar`) to ``tolerance_px``, with coarser templates (supersample 2) and
+    at most 10 steps.
+
+    Raises
+    ------
+    ValueError
+        If the frame shows no sphere.
+    """
+    from scipy.optimize import minimize_scalar  # imported on use: it is slow to import and rarely needed
+
+    image = np.ascontiguousarray(frame, dtype=np.float32)
+    low, high = levels(image)
+    if not high > low:
+        raise ValueError("the frame is uniform")
+    mask = (image > 0.5 * (low + high)).astype(np.uint8)
+    distance = cv2.distanceTransform(mask, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    peaks = distance[(distance >= cv2.dilate(distance, np.ones((3, 3), np.uint8))) & (distance > 2.0)]
+    if not len(peaks):
+        raise ValueError("no sphere of more than 4 px is seen")
+    guess = 2.0 * float(np.median(peaks))
+
+    best = minimize_scalar(
+        lambda diameter: quick_misfit(image, config, diameter),
+        bounds=(0.9 * guess, 1.25 * guess),
+        method="bounded",
+        options={"xatol": tolerance_px},
+    )
+    return float(best.x)
+
+
+OUTLINE_DISAGREEMENT = 0.1
+"""An outline D (:func:`estimate_outline_diameter`) further than this fraction from the
+bright-disk fit's shows that the fit took a feature inside the spheres (a highlight) for them."""
+
+
+def estimated_diameter(frame: np.ndarray, config: DetectConfig) -> tuple[float, str]:
+    """D in px for a movie whose D is not known, and how it was found: the bright-disk fit
+    (:func:`estimate_diameter`), unless the outline of the spheres' mean image
+    (:func:`estimate_outline_diameter`) differs from it by more than :data:`OUTLINE_DISAGREEMENT` — the specular
+    look, whose highlight the disk fit takes for a small disk.
+
+    Raises
+    ------
+    ValueError
+        If the frame shows no sphere.
+    """
+    disk = estimate_diameter(frame, config)
+    outline = estimate_outline_diameter(frame, config.separation_diameters, config.threshold)
+    if outline is not None and abs(disk - outline) > OUTLINE_DISAGREEMENT * outline:
+        return outline, f"the outline of the spheres' mean image; the bright-disk fit gave {disk:.2f} px"
+    return disk, "the bright-disk fit"
+
+
+SPACING_TO_DIAMETER = 1.1
+"""A first D from the spheres' typical spacing (:func:`spacing_px`): in a dense layer the spacing exceeds D by a few
+to a few tens of per cent, and the outline's rounds correct the rest."""
+
+OUTLINE_CONTRAST = 0.1
+"""The outline is the outermost edge of the profile across which it changes by this fraction of its range."""
+
+OUTLINE_SMOOTHING_PX = 0.5
+"""σ of the Gaussian smoothing of |T′| before its maxima are looked for (a tanh edge of w = 1.5 px keeps one)."""
+
+OUTLINE_MIN_PIXELS = 20
+
+OUTLINE_GUARD_PX = 4.0
+"""The outline's profile takes only pixels this much nearer to the sphere than to any other: beyond R, the edge of a
+neighbour in contact would otherwise brighten (or darken) the profile and move the outline out by 0.3 px."""
+
+OUTLINE_ROUNDS = 2
+
+OUTLINE_MAX_SPACINGS = 1.25
+"""An outline wider than this many spacings is not the spheres' (projections overlap down to 0.8 D, so D is at most
+1.25 times their spacing): where the centres miss spheres (dim ones in a vignetted corner), their light joins their
+neighbours' cells and shows an edge further out."""
+
+
+def spacing_px(frame: np.ndarray) -> float | None:
+    """The spheres' typical centre-to-centre distance in ``frame`` (px): the highest maximum, beyond its first
+    minimum, of the frame's autocorrelation averaged over directions (each lag normalized by its overlap, lags up to
+    a third of the frame's shorter side) — the nearest neighbours' ring; None where it has none."""
+    image = np.asarray(frame, dtype=np.float64)
+    image = image - image.mean()
+    height, width = image.shape
+    spectrum = np.fft.rfft2(image, s=(2 * height, 2 * width))
+    correlation = np.fft.irfft2(spectrum * np.conj(spectrum), s=(2 * height, 2 * width))
+    most = min(height, width) // 3
+    lags_y = np.arange(0, most + 1)
+    lags_x = np.arange(-most, most + 1)
+    block = correlation[np.ix_(lags_y, lags_x % (2 * width))]
+    overlap = (height - lags_y)[:, None] * (width - np.abs(lags_x))[None, :]
+    distance = np.rint(np.hypot(lags_y[:, None], lags_x[None, :])).astype(np.int64)
+    inside = distance <= most
+    averaged = np.bincount(distance[inside], (block / overlap)[inside]) / np.bincount(distance[inside])
+    slope = np.diff(averaged)
+    minima = np.flatnonzero((slope[:-1] < 0) & (slope[1:] >= 0)) + 1
+    if not len(minima) or not averaged[0] > 0:
+        return None
+    maxima = np.flatnonzero((slope[minima[0] : -1] > 0) & (slope[minima[0] + 1 :] <= 0)) + minima[0] + 1
+    if not len(maxima):
+        return None
+    peak = int(maxima[np.argmax(averaged[maxima])])
+    # Parabola through the maximum and its neighbours.
+    left, middle, right = averaged[peak - 1 : peak + 2]
+    curvature = left - 2.0 * middle + right
+    return float(peak + (0.5 * (left - right) / curvature if curvature < 0 else 0.0))
+
+
+def outline_radius(profile: RadialProfile) -> float | None:
+    """The radius of the spheres' outline (px) from their profile measured out beyond it (where, beyond the outline,
+    every pixel shows the plate): the outermost local maximum of |T′| (smoothed, :data:`OUTLINE_SMOOTHING_PX`) across
+    which T changes, from 2 px inside to 2 px outside, by more than :data:`OUTLINE_CONTRAST` of its whole range,
+    with a parabola through it and its neighbours — whatever the look, a bright disk's edge or a dark rim against
+    the plate. None if that edge lies within 2 px of the profile's end (the plate beyond it not seen)."""
+    r, brightness = profile.r_px, profile.brightness
+    steepness = gaussian_filter1d(np.abs(np.gradient(brightness, r)), OUTLINE_SMOOTHING_PX / PROFILE_BIN_PX)
+    inner = steepness[1:-1]
+    peaks = np.flatnonzero((inner >= steepness[:-2]) & (inner > steepness[2:])) + 1
+    step = np.abs(np.interp(r[peaks] + 2.0, r, brightness) - np.interp(r[peaks] - 2.0, r, brightness))
+    edges = peaks[step > OUTLINE_CONTRAST * (brightness.max() - brightness.min())]
+    if not len(edges) or r[edges[-1]] > r[-1] - 2.0:
+        return None
+    k = int(edges[-1])
+    left, middle, right = steepness[k - 1 : k + 2]
+    curvature = left - 2.0 * middle + right
+    shift = 0.5 * (left - right) / curvature if curvature < 0 else 0.0
+    return float(r[k] + shift * (r[k + 1] - r[k]))
+
+
+def estimate_outline_diameter(frame: np.ndarray, separation_diameters: float, threshold: float) -> float | None:
+    """D in px from the outline of the spheres' mean image, for looks other than a bright disk: a first D from
+    their spacing (:func:`spacing_px` / :data:`SPACING_TO_DIAMETER`), then :data:`OUTLINE_ROUNDS` times the
+    radial-symmetry centres for that D (:class:`pipeline.symmetry.SymmetryLocator`), their profile out to 0.75 ×
+    the spacing, and D = 2 × its :func:`outline_radius`. None where the frame shows no spacing or no outline, or one
+    wider than :data:`OUTLINE_MAX_SPACINGS` spacings."""
+    spacing = spacing_px(frame)
+    if spacing is None:
+        return None
+    diameter = spacing / SPACING_TO_DIAMETER
+    image = np.ascontiguousarray(frame, dtype=np.float64)
+    for _ in range(OUTLINE_ROUNDS):
+        if not diameter > 4:
+            return None
+        found = SymmetryLocator("radial-symmetry", diameter, separation_diameters, threshold).locate_array(image)
+        if len(found) < 2:
+            return None
+        # Only spheres whose reach no sphere cut by the frame's edge enters (such a sphere may not be found, and its
+        # pixels would join their cells).
+        reach = 0.75 * spacing
+        margin = reach + diameter
+        height, width = image.shape
+        x, y = found[:, 0], found[:, 1]
+        clear = (x >= margin) & (x <= width - 1 - margin) & (y >= margin) & (y <= height - 1 - margin)
+        if not clear.any():
+            return None
+        profile = profile_about(image, x.copy(), y.copy(), reach, OUTLINE_MIN_PIXELS, clear, OUTLINE_GUARD_PX)
+        radius = outline_radius(profile) if profile is not None else None
+        if radius is None or 2.0 * radius > OUTLINE_MAX_SPACINGS * spacing:
+            return None
+        diameter = 2.0 * radius
+    return diameter

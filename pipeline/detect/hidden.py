@@ -1,0 +1,293 @@
+"""The fast method's search for spheres its candidates miss: caps of spheres beyond the frame's edge, spheres whose
+projection another's hides in part (out of the focal plane), and light no fitted sphere explains.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from pipeline.detect.edge_model import FIT_HALF_WIDTH_PX, annulus_buffers, bottom_first, gather
+from pipeline.detect.frame_ops import NOT_FOUND, TABLE_STEP_PX2, TRANSMITTANCE_REACH_PX, neighbours
+
+MISFIT_FACTOR = 2.0
+
+MISFIT_CONTRAST = 0.1
+"""A fit whose annulus residual exceeds :data:`MISFIT_FACTOR` times the frame's median, or :data:`MISFIT_CONTRAST`
+times its own contrast, is looked at for a hidden sphere."""
+
+HIDDEN_NOISE_FACTOR = 6.0
+
+HIDDEN_EP_FACTOR = 10.0
+"""A sphere found hidden is kept if its annulus residual is at most :data:`HIDDEN_NOISE_FACTOR` times the frame's
+median and its ``ep`` at most :data:`HIDDEN_EP_FACTOR` times the median ``ep``: part of its edge is hidden, and in a
+cluster of overlapping projections out of the plane its neighbours' fits are still settling, so the bounds are
+wider than a sphere in full view would need (a start in a gap between spheres is told by its dark middle,
+:func:`pipeline.detect.frame_ops.disc_mean`)."""
+
+HIDDEN_BETTER_FIT = 0.8
+"""A hidden sphere beyond those bounds is kept if, with it, the spheres whose annulus it reaches leave at most this
+fraction of the squared residual they left without it: in a cluster its neighbours' fits improve with it."""
+
+
+HIDDEN_START_RADII = 1.8
+"""A hidden sphere's start lies 0.9 D (in radii, 1.8 R) from the sphere that hides it: projections overlap down to
+about 0.8 D."""
+KNOWN_SPHERE_RADII = 1.4
+"""A start within 0.7 D (1.4 R) of a known sphere is that sphere's own light, not a hidden one."""
+HIDDEN_APART_RADII = 1.2
+"""Two starts for hidden spheres at least 0.6 D (1.2 R) apart, the closest separation of candidates."""
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True)
+def border_caps(image, xs, ys, half, radius):  # pragma: no cover - compiled
+    """Centres of spheres beyond the frame's edge whose caps show on it and that no (x, y) accounts for.
+
+    Along each of the frame's four border lines, a run above ``half`` of half-length L is the chord of a circle of
+    radius R at depth √(R² − L²) from the line, inside or outside the frame; a run with no centre near either place is
+    a cap of a sphere outside. Runs reaching a corner or longer than a diameter (touching caps) are left out.
+    """
+    height, width = image.shape
+    found_x = []
+    found_y = []
+    tolerance2 = (0.5 * radius) ** 2
+    for side in range(4):
+        length = width if side < 2 else height
+        start = NOT_FOUND
+        before = 0.0
+        for p in range(length):
+            if side == 0:
+                v = image[0, p] - half
+            elif side == 1:
+                v = image[height - 1, p] - half
+            elif side == 2:
+                v = image[p, 0] - half
+            else:
+                v = image[p, width - 1] - half
+            if v >= 0.0 and before < 0.0 and p > 0:
+                start = (p - 1) + before / (before - v)
+            elif v < 0.0 and before >= 0.0 and p > 0 and start > NOT_FOUND:
+                end = (p - 1) + before / (before - v)
+                chord = 0.5 * (end - start)
+                if 0.0 < chord <= radius:
+                    middle = 0.5 * (start + end)
+                    depth = math.sqrt(radius * radius - chord * chord)
+                    for inward in (depth, -depth):
+                        if side == 0:
+                            cx, cy = middle, inward
+                        elif side == 1:
+                            cx, cy = middle, height - 1 - inward
+                        elif side == 2:
+                            cx, cy = inward, middle
+                        else:
+                            cx, cy = width - 1 - inward, middle
+                        known = False
+                        for m in range(xs.shape[0]):
+                            if (xs[m] - cx) ** 2 + (ys[m] - cy) ** 2 < tolerance2:
+                                known = True
+                                break
+                        if known:
+                            break
+                    else:
+                        found_x.append(cx)
+                        found_y.append(cy)
+                start = NOT_FOUND
+            before = v
+    return np.array(found_x, dtype=np.float64), np.array(found_y, dtype=np.float64)
+
+
+@numba.njit(nogil=True, cache=True)
+def overlap_starts(image, plate_map, fits, keep, radius, transparency, clip):
+    # pragma: no cover - compiled
+    """Starts for spheres hidden in another's blob (overlapping projections, which give one candidate).
+
+        A fit whose annulus residual is large (:data:`MISFIT_FACTOR`, :data:`MISFIT_CONTRAST`) has unmodelled light:
+        the pixels of its annulus brighter than the model of it and its neighbours by half its contrast lie towards the
+        hidden sphere, whose start is put 0.9 D from the centre in their mean direction (projections overlap down to
+        ≈ 0.8 D), unless a known sphere lies within 0.7 D of it or it lies within R/2 of the frame's edge. ``fits`` are
+    the frame's fits (:data:`pipeline.detect.edge_fit.Fits`), those marked ``keep`` the spheres known."""
+    x, y, peak, plates, sizes, _, noise = fits
+    kept = np.flatnonzero(keep)
+    found_x = []
+    found_y = []
+    if kept.shape[0] == 0:
+        return np.array(found_x, dtype=np.float64), np.array(found_y, dtype=np.float64)
+    typical = np.median(noise[kept])
+    height, width = image.shape
+    hi = radius + FIT_HALF_WIDTH_PX
+    outer = radius + TRANSMITTANCE_REACH_PX[1]
+    scale = 1.0 / TABLE_STEP_PX2
+    buffers = annulus_buffers(radius)
+    dx, dy, value, cover, glow, seen, behind = buffers[:7]
+    starts = np.zeros(1, dtype=np.int64)
+    near = np.zeros(0, dtype=np.int64)
+    have_neighbours = False
+    for m in kept:
+        contrast = peak[m] - plates[m]
+        if not (noise[m] > MISFIT_FACTOR * typical or noise[m] > MISFIT_CONTRAST * contrast):
+            continue
+        if not have_neighbours:  # found once, for the first misfit of the frame
+            starts, near = neighbours(x, y, hi + outer)
+            bottom_first(starts, near, sizes)
+            have_neighbours = True
+        pixels, in_front = gather(
+            image,
+            plate_map,
+            m,
+            x,
+            y,
+            sizes,
+            peak,
+            starts,
+            near,
+            radius,
+            FIT_HALF_WIDTH_PX,
+            transparency,
+            1,
+            clip,
+            buffers,
+        )
+        sx = sy = 0.0
+        count = 0
+        for j in range(pixels):
+            u = (dx[j] * dx[j] + dy[j] * dy[j]) * sizes[m] * scale
+            i = int(u)
+            own = transparency[i] + (transparency[i + 1] - transparency[i]) * (u - i)
+            model = peak[m] - (peak[m] - plates[m] * seen[j] - behind[j]) * own
+            if in_front:
+                model = glow[j] + cover[j] * model
+            if value[j] - model > 0.5 * contrast:
+                sx += dx[j]
+                sy += dy[j]
+                count += 1
+        length = math.sqrt(sx * sx + sy * sy)
+        if count < 10 or length <= 0.0:
+            continue
+        cx = x[m] + HIDDEN_START_RADII * radius * sx / length
+        cy = y[m] + HIDDEN_START_RADII * radius * sy / length
+        margin = 0.5 * radius
+        if not (margin <= cx <= width - 1 - margin and margin <= cy <= height - 1 - margin):
+            continue  # most often light from beyond the frame's edge, a cap rather than a hidden sphere
+        # A hidden sphere lies at least ≈ 0.8 D from every other; a start near a known sphere is that sphere's light.
+        known = False
+        for n in range(x.shape[0]):
+            if n != m and (x[n] - cx) ** 2 + (y[n] - cy) ** 2 < (KNOWN_SPHERE_RADII * radius) ** 2:
+                known = True
+                break
+        for n in range(len(found_x)):
+            if (found_x[n] - cx) ** 2 + (found_y[n] - cy) ** 2 < (KNOWN_SPHERE_RADII * radius) ** 2:
+                known = True
+                break
+        if not known:
+            found_x.append(cx)
+            found_y.append(cy)
+    return np.array(found_x, dtype=np.float64), np.array(found_y, dtype=np.float64)
+
+
+@numba.njit(nogil=True, cache=True)
+def uncovered_starts(small, level, factor, x, y, keep, taken_x, taken_y, radius):  # pragma: no cover - compiled
+    """Starts for spheres whose light no kept fit explains, from the shrunk frame ``small`` (blocks of ``factor``
+    px): its pixels above ``level`` farther than R + 1 px from every kept centre are light no fit accounts for. The
+    one deepest inside such light (its distance to the nearest pixel that is not, at least R/4) is a start, and so on
+    down, none within 0.6 D of another or of a start already ``taken``, nor within R/2 of the frame's edge (caps
+    beyond the edge are :func:`border_caps`'). A start within 0.9 D of a kept centre lies on the visible part of a
+    sphere that centre's sphere partly hides: it moves out to 0.9 D along the line between them (projections overlap
+    down to ≈ 0.8 D), and is dropped if it then lies within 0.7 D of a kept centre.
+
+    In a cluster of overlapping projections a sphere may get no candidate of its own (the distance transform of the
+    union of its disks peaks between them); the fits of the others uncover it."""
+    height, width = small.shape
+    offset = 0.5 * (factor - 1)
+    bright = small > level
+    cut = (radius + 1.0) / factor
+    cut2 = cut * cut
+    kept = np.flatnonzero(keep)
+    for m in kept:
+        cx = (x[m] - offset) / factor
+        cy = (y[m] - offset) / factor
+        for row in range(max(0, math.ceil(cy - cut)), min(height - 1, math.floor(cy + cut)) + 1):
+            for column in range(max(0, math.ceil(cx - cut)), min(width - 1, math.floor(cx + cut)) + 1):
+                if (column - cx) ** 2 + (row - cy) ** 2 <= cut2:
+                    bright[row, column] = False
+    reach = int(radius / factor) + 2
+    depth_rows = []
+    depth_columns = []
+    depths = []
+    minimum = 0.25 * radius / factor
+    for row in range(height):
+        for column in range(width):
+            if not bright[row, column]:
+                continue
+            nearest2 = float(reach * reach)
+            for r in range(row - reach, row + reach + 1):
+                for c in range(column - reach, column + reach + 1):
+                    d2 = float((r - row) ** 2 + (c - column) ** 2)
+                    if d2 < nearest2 and (r < 0 or r >= height or c < 0 or c >= width or not bright[r, c]):
+                        nearest2 = d2
+            depth = math.sqrt(nearest2)
+            if depth >= minimum:
+                depth_rows.append(row)
+                depth_columns.append(column)
+                depths.append(depth)
+    found_x = []
+    found_y = []
+    if len(depths) == 0:
+        return np.array(found_x, dtype=np.float64), np.array(found_y, dtype=np.float64)
+    order = np.argsort(-np.array(depths))
+    apart2 = (HIDDEN_APART_RADII * radius) ** 2
+    margin = 0.5 * radius
+    full_height, full_width = height * factor, width * factor
+    for k in order:
+        px = depth_columns[k] * factor + offset
+        py = depth_rows[k] * factor + offset
+        nearest = -1
+        nearest2 = (HIDDEN_START_RADII * radius) ** 2
+        for m in kept:
+            d2 = (x[m] - px) ** 2 + (y[m] - py) ** 2
+            if d2 < nearest2:
+                nearest = m
+                nearest2 = d2
+        if nearest >= 0:
+            length = math.sqrt(nearest2)
+            px = x[nearest] + HIDDEN_START_RADII * radius * (px - x[nearest]) / length
+            py = y[nearest] + HIDDEN_START_RADII * radius * (py - y[nearest]) / length
+        if not (margin <= px <= full_width - 1 - margin and margin <= py <= full_height - 1 - margin):
+            continue
+        close = False
+        for m in kept:
+            if (x[m] - px) ** 2 + (y[m] - py) ** 2 < (KNOWN_SPHERE_RADII * radius) ** 2:
+                close = True
+                break
+        for n in range(len(found_x)):
+            if (found_x[n] - px) ** 2 + (found_y[n] - py) ** 2 < apart2:
+                close = True
+                break
+        for n in range(taken_x.shape[0]):
+            if (taken_x[n] - px) ** 2 + (taken_y[n] - py) ** 2 < apart2:
+                close = True
+                break
+        if not close:
+            found_x.append(px)
+            found_y.append(py)
+    return np.array(found_x, dtype=np.float64), np.array(found_y, dtype=np.float64)
+
+
+@numba.njit(nogil=True, cache=True)
+def reached_by(x, y, m, h, radius):  # pragma: no cover - compiled
+    """Whether sphere ``h`` reaches sphere ``m``'s annulus (with its neighbours' reach)."""
+    return (x[m] - x[h]) ** 2 + (y[m] - y[h]) ** 2 < (2.0 * radius + FIT_HALF_WIDTH_PX + TRANSMITTANCE_REACH_PX[1]) ** 2
+
+
+@numba.njit(nogil=True, cache=True)
+def reached(x, y, chosen, radius):  # pragma: no cover - compiled
+    """The ``chosen`` spheres and those whose annulus one of them reaches (:func:`reached_by`)."""
+    reached = chosen.copy()
+    picked = np.flatnonzero(chosen)
+    for m in range(x.shape[0]):
+        for h in picked:
+            if reached_by(x, y, m, h, radius):
+                reached[m] = True
+                break
+    return reached

@@ -1,0 +1,296 @@
+"""The accurate method: every sphere refined against the model of the whole frame, after the convolution-based
+least-squares method of the authors' lab (M. D. Shattuck, Levich Institute); it also serves the estimate of D.
+
+1. **Levels.** The plate level B and the sphere level start as the 5th and 99.5th percentiles of the frame; B is
+   refitted by linear least squares at every step of the fit.
+2. **Candidates.** Local maxima of the frame smoothed with a Gaussian of σ = ``smoothing_diameters`` · D, at least
+   ``separation_diameters`` · D apart, brighter than B + ``threshold`` × (sphere level − B); sub-pixel start by a
+   parabola through the maximum and its neighbours.
+3. **Fit.** The frame is modelled as the plate with every sphere composited on it,
+   μ = B (1 − α) + A f per sphere (:mod:`pipeline.particle_model`), and each sphere's centre and peak A are refined by
+   Gauss–Newton steps on the residual of the whole model, so touching and overlapping neighbours are accounted for
+   (block-Jacobi: all spheres step together, then the model is redrawn). After half the steps, the spheres the
+   model still lacks join the fit, started at the maxima of the squared residual one more sphere would remove
+   (:meth:`JointFitLocator.missing`): caps of spheres beyond the frame's edge, whose light would pull their
+   neighbours, and, out of the focal plane, spheres partly hidden by a nearer one or sharing one candidate with it.
+   Of two fits closer than ``separation_diameters`` · D (two starts on one sphere), the less certain is dropped.
+4. **Uncertainty.** ``ep`` is the standard error of the centre from the fit, √(σ̂² [(JᵀJ)⁻¹]), σ̂² the residual
+   variance of the sphere's pixels, averaged over x and y.
+
+Units: pixels, origin at the centre of pixel (0, 0), x to the right, y down; levels in the frame's digital numbers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numba
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pipeline.detect.config import DetectConfig
+from pipeline.detect.frame_ops import drop_duplicates, levels, moments, peaks
+from pipeline.detect.locator import DETECTION_COLUMNS, Locator
+from pipeline.particle_model import TAIL, Look, build_templates, composite, lerp, phase_of, row_spans
+
+MISSING_GAIN = 0.02
+"""A start for a sphere the model lacks must remove at least this fraction of the squared residual a whole sphere
+on the plate would (:meth:`JointFitLocator.missing`): a cap whose centre lies 0.9 R beyond the frame's edge shows
+about that much. Caps left out pull their neighbours' fits and so the estimate of D: at 0.1 it came out 0.06 px
+low on the paper window at φ = 0.72 and 0.17 px low at 0.80 (D = 40.65 px), at 0.02 within 0.01 and 0.04."""
+
+
+@numba.njit(nogil=True, cache=True, fastmath=True)
+def _gauss_newton(residual, plate, xs, ys, amps, dadx, dady, alpha, phases, centre, spans):  # pragma: no cover
+    """One Gauss–Newton step (Δx, Δy, ΔA) per sphere on the shared residual, and the fit's variances of x and y.
+
+    Model of sphere n's pixels: μ = B (1 − α) + A α, so ∂μ/∂x = (A − B) ∂α/∂x, ∂μ/∂A = α.
+    """
+    height, width = residual.shape
+    size = alpha.shape[-1]
+    count = xs.shape[0]
+    steps = np.zeros((count, 3))
+    variances = np.full((count, 2), np.inf)
+    for n in range(count):
+        ix, a, tx = phase_of(xs[n], phases)
+        iy, b, ty = phase_of(ys[n], phases)
+        w00 = (1.0 - ty) * (1.0 - tx)
+        w01 = (1.0 - ty) * tx
+        w10 = ty * (1.0 - tx)
+        w11 = ty * tx
+        contrast = amps[n] - plate
+        top = iy - centre
+        left = ix - centre
+        m = np.zeros((3, 3))
+        v = np.zeros(3)
+        squares = 0.0
+        pixels = 0
+        for row in range(size):
+            y = top + row
+            if y < 0 or y >= height:
+                continue
+            for col in range(max(spans[row, 0], -left), min(spans[row, 1], width - left)):
+                x = left + col
+                jx = contrast * lerp(dadx, 0, b, a, row, col, w00, w01, w10, w11)
+                jy = contrast * lerp(dady, 0, b, a, row, col, w00, w01, w10, w11)
+                ja = lerp(alpha, 0, b, a, row, col, w00, w01, w10, w11)
+                r = residual[y, x]
+                m[0, 0] += jx * jx
+                m[0, 1] += jx * jy
+                m[0, 2] += jx * ja
+                m[1, 1] += jy * jy
+                m[1, 2] += jy * ja
+                m[2, 2] += ja * ja
+                v[0] += jx * r
+                v[1] += jy * r
+                v[2] += ja * r
+                squares += r * r
+                pixels += 1
+        m[1, 0] = m[0, 1]
+        m[2, 0] = m[0, 2]
+        m[2, 1] = m[1, 2]
+        if pixels <= 3:
+            continue
+        determinant = np.linalg.det(m)
+        if not determinant > 1e-12 * (m[0, 0] * m[1, 1] * m[2, 2] + 1e-300):
+            continue
+        inverse = np.linalg.inv(m)
+        steps[n] = inverse @ v
+        noise = squares / (pixels - 3)
+        variances[n, 0] = noise * inverse[0, 0]
+        variances[n, 1] = noise * inverse[1, 1]
+    return steps, variances
+
+
+class JointFitLocator(Locator):
+    """The accurate method: finds and fits the spheres of frames of one movie; the model templates are built once.
+
+    Parameters
+    ----------
+    config
+        The detection parameters.
+    """
+
+    def __init__(self, config: DetectConfig) -> None:
+        super().__init__(config)
+        look = Look(
+            kind=config.look,
+            radius_px=config.diameter_px / 2.0,
+            edge_width_px=config.edge_width_px,
+            sigma_px=1.0,
+            ring_radius_px=0.0,
+            highlight_width_px=1.0,
+            diffuse=0.0,
+        )
+        self.templates = build_templates(look, config.supersample)
+        tail = np.float32(TAIL)
+        alpha = self.templates.alpha[None]
+        self.alpha = alpha
+        self.dadx = self.templates.dadx[None]
+        self.dady = self.templates.dady[None]
+        self.spans = row_spans(np.abs(alpha) > tail)
+        radius = max(1, round(config.separation_diameters * config.diameter_px / 2.0))
+        self.peak_kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+
+    def candidates(self, image: np.ndarray, level: float, contrast: float) -> tuple[np.ndarray, np.ndarray]:
+        """Sub-pixel starting centres (x, y) of bright blobs in a float32 image: local maxima of the smoothed image
+        above ``level`` + ``threshold`` · ``contrast``, at least the separation apart."""
+        sigma = self.config.smoothing_diameters * self.config.diameter_px
+        smooth = cv2.GaussianBlur(image, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+        separation = self.config.separation_diameters * self.config.diameter_px
+        dilated = cv2.dilate(smooth, self.peak_kernel)
+        return peaks(smooth, dilated, level + self.config.threshold * contrast, separation, 1)
+
+    def missing(
+        self, image: np.ndarray, plate: float, top: float, xs: np.ndarray, ys: np.ndarray, amps: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Starts (x, y) for the spheres the fitted model of ``image`` still lacks, centres beyond the frame's edge
+        included.
+
+        A sphere of peak ``top`` composited over the model μ at p changes it by c t_p, t_p(q) = α(q − p) (top − μ(q)),
+        and removes (Σ r t_p)² / Σ t_p² of the squared residual r = I − μ at the best c = Σ r t_p / Σ t_p²: both
+        sums are correlations of the frame with the template α (or α²), so the whole map costs two filterings. Its
+        local maxima at least the separation apart are starts where the removed residual is at least
+        :data:`MISSING_GAIN` of a whole sphere's on the plate, (top − B)² Σ α², and 0.5 < c < 1.5: a sphere half
+        hidden by a nearer one out of the plane, one that shares a single candidate with an overlapping neighbour
+        (whose fit then sits between them), a cap of one beyond the frame's edge. A start next to a sphere the model
+        has already explains little and falls below the bound; one within R/2 of a fitted centre is that sphere's own
+        misfit (the wider edge of a saturated disk) and is left out."""
+        kernel = np.ascontiguousarray(self.templates.alpha[0, 0], dtype=np.float32)
+        pad = self.templates.centre
+        model = self.model(image.shape, plate, xs, ys, amps)
+        change = np.maximum(np.float32(top) - model, 0.0)
+        weighted = cv2.copyMakeBorder(change * (image - model), pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0.0)
+        squared = cv2.copyMakeBorder(change * change, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0.0)
+        numerator = cv2.filter2D(weighted, cv2.CV_32F, kernel, borderType=cv2.BORDER_CONSTANT)
+        denominator = cv2.filter2D(squared, cv2.CV_32F, kernel * kernel, borderType=cv2.BORDER_CONSTANT)
+        full = (top - plate) ** 2 * float(np.sum(kernel.astype(np.float64) ** 2))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scale = numerator / denominator
+            gain = np.where((scale > 0.5) & (scale < 1.5), numerator * scale, 0.0).astype(np.float32)
+        separation = self.config.separation_diameters * self.config.diameter_px
+        found_x, found_y = peaks(gain, cv2.dilate(gain, self.peak_kernel), MISSING_GAIN * full, separation, 1)
+        if len(found_x) == 0:
+            return np.zeros(0), np.zeros(0)
+        starts = np.column_stack([found_x, found_y]) - pad
+        if len(xs):
+            reach = 0.25 * self.config.diameter_px
+            starts = starts[
+                ~np.isfinite(cKDTree(np.column_stack([xs, ys])).query(starts, distance_upper_bound=reach)[0])
+            ]
+        return starts[:, 0], starts[:, 1]
+
+    def model(
+        self, shape: tuple[int, int], plate: float, xs: np.ndarray, ys: np.ndarray, amps: np.ndarray
+    ) -> np.ndarray:
+        """The modelled frame: the plate with every sphere composited on it."""
+        image = np.full(shape, plate, dtype=np.float32)
+        composite(
+            image,
+            xs,
+            ys,
+            amps,
+            np.zeros(len(xs), dtype=np.int64),
+            self.alpha,
+            self.alpha,
+            True,
+            True,
+            self.templates.phases,
+            self.templates.centre,
+            self.spans,
+        )
+        return image
+
+    def _fit(
+        self, image: np.ndarray, plate: float, xs: np.ndarray, ys: np.ndarray, amps: np.ndarray, iterations: int
+    ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Block-Jacobi Gauss–Newton steps of every sphere against the whole frame's model, at most ``iterations``,
+        until the largest step of a centre is below ``tolerance_px``.
+
+        Each step first refits the plate level B by linear least squares: the model is μ = B T + S, with T the
+        plate's transmittance Π(1 − α) and S the spheres' light, so B = Σ T (I − S) / Σ T². A percentile is a
+        poor plate level in a dense packing, where the plate shows only in small gaps.
+        """
+        variances = np.full((len(xs), 2), np.inf)
+        for _ in range(iterations):
+            spheres = self.model(image.shape, 0.0, xs, ys, amps)
+            transmittance = self.model(image.shape, 1.0, xs, ys, np.zeros_like(amps))
+            weight = float(np.sum(transmittance * transmittance, dtype=np.float64))
+            if weight > 1.0:
+                plate = float(np.sum(transmittance * (image - spheres), dtype=np.float64) / weight)
+            residual = image - spheres - plate * transmittance
+            steps, variances = _gauss_newton(
+                residual,
+                plate,
+                xs,
+                ys,
+                amps,
+                self.dadx,
+                self.dady,
+                self.alpha,
+                self.templates.phases,
+                self.templates.centre,
+                self.spans,
+            )
+            # Keep steps within a pixel: the linearization holds over the edge width, not beyond.
+            steps[:, :2] = np.clip(steps[:, :2], -1.0, 1.0)
+            xs, ys, amps = xs + steps[:, 0], ys + steps[:, 1], amps + steps[:, 2]
+            if not len(steps) or np.max(np.abs(steps[:, :2])) < self.config.tolerance_px:
+                break
+        return plate, xs, ys, amps, variances
+
+    def _fit_frame(self, frame: np.ndarray) -> tuple | None:
+        """The fitted frame: (image, plate, x, y, peak, variances) of the spheres kept, or None without any."""
+        image = np.ascontiguousarray(frame, dtype=np.float32)
+        plate, top = levels(image)
+        if not top > plate:  # a uniform frame holds no sphere
+            return None
+        xs, ys = self.candidates(image, plate, top - plate)
+        if len(xs) == 0:
+            return None
+        amps = np.full(len(xs), top, dtype=np.float64)
+        start_x, start_y = xs.copy(), ys.copy()
+        first = max(1, self.config.iterations // 2)
+        plate, xs, ys, amps, variances = self._fit(image, plate, xs, ys, amps, first)
+        extra_x, extra_y = self.missing(image, plate, top, xs, ys, amps)
+        if len(extra_x):
+            xs, ys = np.concatenate([xs, extra_x]), np.concatenate([ys, extra_y])
+            amps = np.concatenate([amps, np.full(len(extra_x), top)])
+            start_x, start_y = np.concatenate([start_x, extra_x]), np.concatenate([start_y, extra_y])
+        plate, xs, ys, amps, variances = self._fit(image, plate, xs, ys, amps, max(1, self.config.iterations - first))
+        limit = 0.5 * self.config.diameter_px
+        moved = np.hypot(xs - start_x, ys - start_y)
+        good = np.isfinite(xs) & np.isfinite(ys) & (moved < limit) & (amps > plate)
+        good &= np.all(np.isfinite(variances), axis=1)
+        distance = self.config.separation_diameters * self.config.diameter_px
+        drop_duplicates(xs, ys, variances.sum(axis=1), good, distance)
+        return image, plate, xs[good], ys[good], amps[good], variances[good]
+
+    def locate_array(self, frame: np.ndarray) -> np.ndarray:
+        """Every sphere of one frame as rows in the order of :data:`pipeline.detect.locator.COLUMNS`; all finite."""
+        fitted = self._fit_frame(frame)
+        if fitted is None:
+            return np.zeros((0, DETECTION_COLUMNS))
+        image, plate, xs, ys, amps, variances = fitted
+        mass = (amps - plate) * float(self.alpha[0, 0, 0].sum())
+        ep = np.sqrt(variances.mean(axis=1))
+        size, ecc = moments(image, xs, ys, np.full(len(xs), plate), 0.5 * self.config.diameter_px)
+        table = np.column_stack([xs, ys, mass, size, ecc, amps - plate, ep])
+        return table[np.isfinite(table).all(axis=1)]
+
+    def misfit(self, frame: np.ndarray) -> float:
+        """Mean squared residual of the fitted model over the frame (digital numbers squared); inf without spheres."""
+        fitted = self._fit_frame(frame)
+        if fitted is None or not len(fitted[2]):
+            return float("inf")
+        image, plate, xs, ys, amps, _ = fitted
+        residual = image - self.model(image.shape, plate, xs, ys, amps)
+        return float(np.mean(residual.astype(np.float64) ** 2))
+
+
+def quick_misfit(image: np.ndarray, config: DetectConfig, diameter_px: float) -> float:
+    """:meth:`JointFitLocator.misfit` of a float32 frame for spheres of ``diameter_px``, with coarser templates
+    (supersample 2) and at most 10 steps."""
+    trial = dataclasses.replace(config, diameter_px=diameter_px, supersample=2, iterations=min(config.iterations, 10))
+    return JointFitLocator(trial).misfit(image)

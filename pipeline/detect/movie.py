@@ -1,0 +1,380 @@
+"""Detection of a whole movie: every decision ``grainpipe detect`` makes, as one Python call.
+
+:func:`plan_detection` looks at the movie's first frame and decides what the frames are fitted with — D (given, the
+movie's own, or estimated), the method (the default follows the spheres' look), the illumination divided out and
+the plate's texture fitted against — and says each decision as a :class:`Note`. :meth:`DetectionPlan.chunks` then
+detects every frame on threads, in order, as chunks of the detections table, so that a movie of any length streams
+into a run file; :func:`detect_movie` gathers them into one table. The CLI and a sweep worker call the same two.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from pipeline.config import build, stage_settings, to_mapping
+from pipeline.detect.background import FlatFielded, estimate_illumination, estimate_plate
+from pipeline.detect.config import DetectConfig
+from pipeline.detect.diameter import estimated_diameter
+from pipeline.detect.edge_fit import FastLocator
+from pipeline.detect.locator import COLUMNS, Locator
+from pipeline.detect.look import look_note, method_for_look
+from pipeline.detect.methods import make_locator
+from pipeline.errors import InputError
+from pipeline.parallel import ordered_map
+from pipeline.readers import MovieBroken, MovieReader, Selection, movie_of
+
+ROWS_PER_CHUNK = 1 << 16
+"""Detections are handed on in chunks of at least this many rows (and one frame's at most more)."""
+PLATE_FRAMES = 100
+"""Frames, spread evenly over the selection, in which the plate's texture is looked for."""
+
+
+@dataclass(frozen=True)
+class Note:
+    """A decision detection made, or something it saw, in words: ``topic`` is one of ``colour``, ``diameter``,
+    ``method``, ``light``, ``plate`` and ``look``."""
+
+    topic: str
+    text: str
+
+
+@dataclass
+class DetectionPlan:
+    """What detection decided for a movie before detecting its frames (:func:`plan_detection`).
+
+    Attributes
+    ----------
+    movie
+        The movie, its frames and region selected.
+    config
+        The detection parameters as used: D in px and the method decided.
+    locator
+        What fits each frame (divided by the illumination first, where it is uneven).
+    notes
+        The decisions, in the order they were made.
+    attrs
+        What the run file records of them.
+    offset
+        The region's corner (px), added to every position so that positions are in the whole frame's pixels.
+    """
+
+    movie: MovieReader
+    config: DetectConfig
+    locator: Locator
+    notes: list[Note]
+    attrs: dict[str, Any]
+    offset: np.ndarray
+    detected_frames: int = 0
+    detected_rows: int = 0
+    broken: MovieBroken | None = field(default=None, repr=False)
+
+    def chunks(
+        self,
+        workers: int | None = None,
+        progress: Callable[[Iterable, int], Iterable] | None = None,
+        rows_per_chunk: int | None = None,
+    ) -> Iterator[pd.DataFrame]:
+        """The detections table in chunks of about ``rows_per_chunk`` rows, frames in order, detected on
+        ``workers`` threads (default one per core); the last chunk may be empty. ``progress`` wraps the iterator
+        of detected frames (``progress(iterable, total)``, a progress bar). A movie that breaks part-way ends the
+        table at the last good frame and is kept in :attr:`broken`."""
+        offset = self.offset
+        rows_per_chunk = rows_per_chunk or ROWS_PER_CHUNK
+
+        def locate(item: tuple[int, np.ndarray]) -> tuple[int, np.ndarray]:
+            index, frame = item
+            return index, self.locator.locate_array(frame) + offset
+
+        found: list[np.ndarray] = []
+        indices: list[np.ndarray] = []
+        pending = 0
+        frames = ordered_map(locate, self.movie, workers)
+        try:
+            for index, rows in progress(frames, len(self.movie)) if progress else frames:
+                found.append(rows)
+                indices.append(np.full(len(rows), index, dtype=np.int64))
+                self.detected_frames += 1
+                self.detected_rows += len(rows)
+                pending += len(rows)
+                if pending >= rows_per_chunk:
+                    yield _detections_chunk(indices, found)
+                    found, indices, pending = [], [], 0
+        except MovieBroken as error:
+            self.broken = error
+        yield _detections_chunk(indices, found)
+
+
+@dataclass(frozen=True)
+class Detections:
+    """What :func:`detect_movie` found and decided.
+
+    Attributes
+    ----------
+    table
+        One row per sphere and frame: ``frame`` and the columns of :data:`pipeline.detect.locator.COLUMNS`.
+    config
+        The detection parameters as used (``diameter_px``, ``method``).
+    notes
+        The decisions made and what was seen, as :class:`Note`.
+    attrs
+        What a run file records of them (:func:`pipeline.store.write_stage`).
+    broken
+        Where and why the movie broke part-way (the table then ends before that frame), or None.
+    """
+
+    table: pd.DataFrame
+    config: DetectConfig
+    notes: tuple[Note, ...]
+    attrs: Mapping[str, Any]
+    broken: str | None = None
+
+    @property
+    def diameter_px(self) -> float:
+        return self.config.diameter_px
+
+    @property
+    def method(self) -> str:
+        return self.config.method
+
+
+def detect_movie(
+    movie: Any,
+    config: DetectConfig | Mapping[str, Any] | None = None,
+    *,
+    method: str | None = None,
+    diameter_px: float | None = None,
+    frames: tuple[int, int | None] | None = None,
+    region: tuple[tuple[int, int], tuple[int, int]] | None = None,
+    workers: int | None = None,
+    **settings: Any,
+) -> Detections:
+    """Find and fit every sphere in every frame of a movie, deciding what ``grainpipe detect`` decides.
+
+    Parameters
+    ----------
+    movie
+        A movie file or folder of images (:func:`pipeline.readers.open_movie`), a reader, or the frames themselves
+        (a 3-D array, frames × height × width, or a sequence of 2-D arrays).
+    config
+        Detection parameters (:class:`DetectConfig` or a mapping of its keys); default ``configs/detect.toml``.
+    method
+        A method by name, kept whatever the spheres look like; without one the configuration's is used, and the
+        fast default becomes the profile method where the spheres are not bright disks.
+    diameter_px
+        D in px; default the movie's own (an HDF5 stack may record it), else the configuration's (0: estimated).
+    frames, region
+        The frames (start, stop) and the region ((x0, x1), (y0, y1)) in px to detect in; default all.
+    workers
+        Threads detecting frames (default one per core).
+    **settings
+        Single keys of the configuration, e.g. ``fit_size=True``.
+
+    Returns
+    -------
+    Detections
+        The table, the parameters as used, and the notes of each decision.
+
+    Examples
+    --------
+    Two bright disks on a dark plate, D = 20 px:
+
+    >>> yy, xx = np.mgrid[0:64, 0:96]
+    >>> disk = lambda x, y: 1 / (1 + np.exp(2 * (np.hypot(xx - x, yy - y) - 10) / 1.5))
+    >>> frame = (20 + 200 * (disk(30.3, 32.0) + disk(65.0, 31.6))).astype(np.uint8)
+    >>> found = detect_movie(np.stack([frame, frame]), diameter_px=20.0, workers=1)
+    >>> found.method, found.table.frame.tolist()
+    ('fast', [0, 0, 1, 1])
+    >>> found.table[["x", "y"]].round(1).values.tolist()[:2]
+    [[30.3, 32.0], [65.0, 31.6]]
+    """
+    plan = plan_detection(
+        movie, config, method=method, diameter_px=diameter_px, frames=frames, region=region, **settings
+    )
+    with plan.movie:
+        table = pd.concat(list(plan.chunks(workers)), ignore_index=True)
+    return Detections(
+        table=table,
+        config=plan.config,
+        notes=tuple(plan.notes),
+        attrs={**plan.attrs, "detected_frames": plan.detected_frames},
+        broken=str(plan.broken) if plan.broken else None,
+    )
+
+
+def plan_detection(
+    movie: Any,
+    config: DetectConfig | Mapping[str, Any] | None = None,
+    *,
+    method: str | None = None,
+    diameter_px: float | None = None,
+    frames: tuple[int, int | None] | None = None,
+    region: tuple[tuple[int, int], tuple[int, int]] | None = None,
+    source: str = "detect.toml",
+    **settings: Any,
+) -> DetectionPlan:
+    """Open the movie and decide what its frames are fitted with (module docstring); the arguments are those of
+    :func:`detect_movie`, ``source`` names the configuration in errors.
+
+    Raises
+    ------
+    InputError
+        For a movie that cannot be read, a configuration that is not valid, a D that cannot be estimated, or a
+        method that cannot work on the movie.
+    """
+    data = to_mapping(config) if isinstance(config, DetectConfig) else dict(config or stage_settings("detect"))
+    data.update(settings)
+    if method is not None:
+        data["method"] = method
+    start, stop = frames or (0, None)
+    columns, rows = region or (None, None)
+    reader = movie_of(movie, Selection(start=start, stop=stop, rows=rows, columns=columns))
+    try:
+        return _decide(reader, data, method is not None, diameter_px, source)
+    except BaseException:
+        reader.close()
+        raise
+
+
+def _decide(
+    reader: MovieReader, data: dict, method_given: bool, diameter_px: float | None, source: str
+) -> DetectionPlan:
+    """The decisions of :func:`plan_detection` on an open reader."""
+    start = reader.selection.start
+    diameter = diameter_px or reader.attrs.get("diameter_px")
+    if diameter is not None:
+        data["diameter_px"] = float(diameter)
+    config = build(DetectConfig, data, source=source)
+    notes = []
+    if reader.colour:
+        notes.append(Note("colour", f"{reader.path} is in colour; frames are converted to grey"))
+    first = reader.first_frame()
+    estimated = config.diameter_px == 0
+    if estimated:
+        try:
+            diameter, how = estimated_diameter(first, config)
+        except ValueError as error:
+            raise InputError(reader.path, f"frame {start}: cannot estimate D ({error}); give --diameter-px") from None
+        config = dataclasses.replace(config, diameter_px=diameter)
+        notes.append(
+            Note(
+                "diameter",
+                f"D = {diameter:.2f} px, estimated from frame {start} by {how} (give --diameter-px to set it)",
+            )
+        )
+    chosen, share = (config.method, math.nan) if method_given else method_for_look(first, config)
+    if chosen != config.method:
+        config = dataclasses.replace(config, method=chosen)
+        notes.append(
+            Note(
+                "method",
+                f"the spheres of frame {start} are not bright disks ({share:.0%} of the disks the fast method finds is "
+                f"bright, over 90 % for such disks); they are fitted with their own radial profile, measured on that "
+                f"frame (--method {chosen})",
+            )
+        )
+    locator, light = _flat_fielded(reader, config, first, notes)
+    if config.method in ("fast", "accurate"):
+        seen = look_note(first, locator, config)
+        if seen is not None:
+            notes.append(Note("look", f"the spheres of frame {start} {seen}"))
+    plate = None
+    if config.plate_map and config.method == "fast":
+        plate, sampled = _plate_map(reader, locator)
+        if plate is not None:
+            locator = FastLocator(config, plate)
+            locator = FlatFielded(locator, light) if light is not None else locator
+            low, high = np.percentile(plate, [1, 99])
+            notes.append(
+                Note(
+                    "plate",
+                    f"the plate is textured (brightness {low:.3f}–{high:.3f} of its median, 1st–99th percentile, "
+                    f"seen between the spheres of {sampled} frames); spheres are fitted against it "
+                    "(--set plate_map=false to ignore it)",
+                )
+            )
+    selection = reader.selection
+    height, width = reader.full_shape
+    attrs: dict[str, Any] = {
+        "input_path": str(reader.path),
+        "diameter_px": config.diameter_px,
+        "diameter_estimated": estimated,
+        "detect_method": config.method,
+        "frame_px": [int(width), int(height)],
+        "flat_field": light is not None,
+        "plate_map": plate is not None,
+    }
+    if selection.rows or selection.columns:
+        columns = selection.columns or (0, width)
+        rows = selection.rows or (0, height)
+        attrs["region_px"] = [*columns, *rows]
+    if "fps" in reader.attrs:
+        attrs["fps"] = reader.attrs["fps"]
+    x0 = selection.columns[0] if selection.columns else 0
+    y0 = selection.rows[0] if selection.rows else 0
+    offset = np.array([x0, y0, 0, 0, 0, 0, 0], dtype=float)
+    return DetectionPlan(reader, config, locator, notes, attrs, offset)
+
+
+def _flat_fielded(
+    reader: MovieReader, config: DetectConfig, first: np.ndarray, notes: list[Note]
+) -> tuple[Locator, np.ndarray | None]:
+    """The locator of the method decided, dividing every frame by the illumination where the first frame's spheres
+    show it uneven (``flat_field``), and that illumination (None where it is even)."""
+    start = reader.selection.start
+    try:
+        locator = make_locator(config, first)
+    except ValueError as error:
+        raise InputError(reader.path, f"frame {start}: {error}") from None
+    light = estimate_illumination(first, locator) if config.flat_field else None
+    if light is None:
+        return locator, None
+    if config.method == "profile":
+        # The mean profile of spheres lit alike: measured again on the first frame divided by the light.
+        locator = make_locator(config, (first / light).astype(np.float32))
+    notes.append(
+        Note(
+            "light",
+            f"illumination {light.min():.3f}–{light.max():.3f} of its mean, fitted to the spheres of frame {start}; "
+            "frames are divided by it (--set flat_field=false to keep them)",
+        )
+    )
+    return FlatFielded(locator, light), light
+
+
+def _plate_map(reader: MovieReader, locator: Locator) -> tuple[np.ndarray | None, int]:
+    """The plate's relative brightness from up to :data:`PLATE_FRAMES` frames spread over the selection
+    (:func:`pipeline.detect.background.estimate_plate`), on frames divided by the illumination first if ``locator``
+    does, and the number of frames used. A movie that breaks stops the sampling there (detection reports the
+    break)."""
+    start, frames = reader.selection.start, len(reader)
+    step = max(1, frames // PLATE_FRAMES)
+    prepare, inner = (locator.flat, locator.locator) if isinstance(locator, FlatFielded) else (np.asarray, locator)
+    stop = min(start + step * PLATE_FRAMES, start + frames)
+    used = [0]
+
+    def sampled() -> Iterator[np.ndarray]:
+        used[0] = 0
+        try:
+            for index, frame in reader.read(start, stop):
+                if (index - start) % step == 0:
+                    used[0] += 1
+                    yield prepare(frame)
+        except MovieBroken:
+            return
+
+    return estimate_plate(sampled, inner), used[0]
+
+
+def _detections_chunk(indices: list[np.ndarray], found: list[np.ndarray]) -> pd.DataFrame:
+    """One chunk of the detections table from per-frame index and row arrays."""
+    rows = np.concatenate(found) if found else np.zeros((0, len(COLUMNS)))
+    chunk = pd.DataFrame(rows, columns=list(COLUMNS))
+    chunk.insert(0, "frame", np.concatenate(indices) if indices else np.zeros(0, dtype=np.int64))
+    return chunk

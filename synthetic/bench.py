@@ -536,6 +536,48 @@ def _locate_movie(path: Path, locate: Any, workers: int, frames: int) -> tuple[f
     return elapsed, pd.DataFrame({"frame": frame, "x": rows[:, 0], "y": rows[:, 1]})
 
 
+def _detect_methods(path: Path, diameter: float, length: int, defaults: dict, trackpy: Any) -> tuple[dict, int]:
+    """The methods ``bench detect`` times on one movie: name → (frame → rows, threads, frames to time), and how many
+    frames the slow ones are timed on. grainpipe's run as ``grainpipe detect`` does, on one thread per core (and the
+    default on one thread, for the ratio per core); trackpy on one, as its users run ``trackpy.locate``."""
+    cores = default_workers()
+    with open_movie(path, Selection(stop=1)) as movie:
+        first = movie.first_frame()
+
+    def locator(method: str, **changes: Any) -> Any:
+        config = {**defaults, "diameter_px": diameter, "method": method, **changes}
+        return make_locator(build(DetectConfig, config, source="detect.toml"), first).locate_array
+
+    # The fast default's method for this look, as grainpipe detect picks it on the first frame.
+    chosen, _ = method_for_look(first, build(DetectConfig, {**defaults, "diameter_px": diameter}, "detect.toml"))
+    size = int(np.ceil(diameter)) | 1
+    few = max(2, length // 8)
+    methods = {
+        f"grainpipe default ({chosen}), {cores} threads": (locator(chosen), cores, length),
+        f"grainpipe {chosen}, 1 thread": (locator(chosen), 1, length),
+    }
+    if chosen != "fast":
+        methods[f"grainpipe fast (disk fit), {cores} threads"] = (locator("fast"), cores, length)
+    else:
+        # What the last step's every row costs: the same fit on every second row of it.
+        methods[f"grainpipe fast, last step on every 2nd row, {cores} threads"] = (
+            locator("fast", fast_last_stride=2),
+            cores,
+            length,
+        )
+
+    def tracked(frame: np.ndarray) -> np.ndarray:
+        return trackpy.locate(frame, size, separation=int(0.8 * size), preprocess=True)[["x", "y"]].to_numpy()
+
+    methods |= {
+        f"grainpipe accurate, {cores} threads": (locator("accurate"), cores, few),
+        f"grainpipe centroid, {cores} threads": (locator("centroid"), cores, few),
+        f"grainpipe radial-symmetry, {cores} threads": (locator("radial-symmetry"), cores, few),
+        "trackpy.locate, 1 process": (tracked, 1, few),
+    }
+    return methods, few
+
+
 def bench_detect(repeats: int, frames: int) -> str:
     """Run the detection benchmarks and return the report as Markdown tables.
 
@@ -555,7 +597,6 @@ def bench_detect(repeats: int, frames: int) -> str:
         raise InputError("trackpy", "is needed as the benchmark's anchor: pip install -e '.[bench]'") from None
     trackpy.quiet()
     defaults = read_toml(SCENES.parent / "detect.toml")
-    cores = default_workers()
     lines = []
     with tempfile.TemporaryDirectory() as folder:
         movies = (
@@ -569,44 +610,7 @@ def bench_detect(repeats: int, frames: int) -> str:
             diameter = scene.diameter_px
             width, height = scene.camera.sensor_px
 
-            with open_movie(path, Selection(stop=1)) as movie:
-                first = next(iter(movie))[1]
-
-            def locator(method: str, diameter: float = diameter, first: np.ndarray = first, **changes: Any) -> Any:
-                config = {**defaults, "diameter_px": diameter, "method": method, **changes}
-                return make_locator(build(DetectConfig, config, source="detect.toml"), first).locate_array
-
-            # The fast default's method for this look, as grainpipe detect picks it on the first frame.
-            chosen, _ = method_for_look(
-                first, build(DetectConfig, {**defaults, "diameter_px": diameter}, "detect.toml")
-            )
-            size = int(np.ceil(diameter)) | 1
-            few = max(2, length // 8)
-            methods = {
-                f"grainpipe default ({chosen}), {cores} threads": (locator(chosen), cores, length),
-                f"grainpipe {chosen}, 1 thread": (locator(chosen), 1, length),
-            }
-            if chosen != "fast":
-                methods[f"grainpipe fast (disk fit), {cores} threads"] = (locator("fast"), cores, length)
-            else:
-                # What the last step's every row costs: the same fit on every second row of it.
-                methods[f"grainpipe fast, last step on every 2nd row, {cores} threads"] = (
-                    locator("fast", fast_last_stride=2),
-                    cores,
-                    length,
-                )
-            methods |= {
-                f"grainpipe accurate, {cores} threads": (locator("accurate"), cores, few),
-                f"grainpipe centroid, {cores} threads": (locator("centroid"), cores, few),
-                f"grainpipe radial-symmetry, {cores} threads": (locator("radial-symmetry"), cores, few),
-                "trackpy.locate, 1 process": (
-                    lambda frame, size=size: trackpy.locate(frame, size, separation=int(0.8 * size), preprocess=True)[
-                        ["x", "y"]
-                    ].to_numpy(),
-                    1,
-                    few,
-                ),
-            }
+            methods, few = _detect_methods(path, diameter, length, defaults, trackpy)
             spheres = truth.groupby("frame").size().mean()
             lines += [
                 f"## Detection, {label}: {width} × {height} px, {spheres:.0f} spheres recorded per frame "

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import functools
 import time
+from pathlib import Path
 
 from pipeline.command import Command, output_path
 from pipeline.config import build, merge, parse_overrides, parse_toml, read_toml, to_mapping
@@ -115,6 +116,26 @@ def render_scene(run: RunFile, config: str | None, overrides: list[str]) -> Scen
     return scene
 
 
+def _rendered_attrs(run: RunFile, scene: Scene, target: Path, frames: int) -> dict:
+    """The truth file's attributes once its movie is rendered: what the simulation recorded and the camera's."""
+    kept = {key: value for key, value in run.attrs.items() if not key.startswith(CONFIG_ATTR_PREFIX)}
+    kept.update(
+        {
+            "mm_per_px": scene.mm_per_px,
+            "diameter_px": scene.diameter_px,
+            "movie_path": str(target),
+            "movie_frames": frames,
+            "camera_look": scene.camera.look,
+            "camera_bit_depth": scene.camera.bit_depth,
+            "camera_gain_dn_per_e": scene.camera.gain_dn_per_e,
+            "camera_exposure_s": scene.camera.exposure_s,
+            "camera_supersample": scene.camera.supersample,
+            "camera_effects": ",".join(name for name, on in to_mapping(scene.effects).items() if on),
+        }
+    )
+    return kept
+
+
 def _run_render(args: argparse.Namespace) -> int:
     target = output_path(args.output)
     run = open_run(args.truth)
@@ -140,21 +161,7 @@ def _run_render(args: argparse.Namespace) -> int:
             progress=functools.partial(progress, quiet=args.quiet),
             with_crlb=not args.no_crlb,
         )
-    kept = {key: value for key, value in run.attrs.items() if not key.startswith(CONFIG_ATTR_PREFIX)}
-    kept.update(
-        {
-            "mm_per_px": scene.mm_per_px,
-            "diameter_px": scene.diameter_px,
-            "movie_path": str(target),
-            "movie_frames": movie.count,
-            "camera_look": scene.camera.look,
-            "camera_bit_depth": scene.camera.bit_depth,
-            "camera_gain_dn_per_e": scene.camera.gain_dn_per_e,
-            "camera_exposure_s": scene.camera.exposure_s,
-            "camera_supersample": scene.camera.supersample,
-            "camera_effects": ",".join(name for name, on in to_mapping(scene.effects).items() if on),
-        }
-    )
+    kept = _rendered_attrs(run, scene, target, movie.count)
     write_stage(args.truth, "truth", {"truth": rendered}, attrs=kept, config_toml=scene.to_toml())
     if not args.quiet:
         elapsed = time.perf_counter() - started

@@ -182,6 +182,12 @@ def _add_validate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth", metavar="TRUTH.h5", help="run file with the ground truth (default: RUN.h5 itself)")
 
 
+def _print_figures(title: str, figures: dict[str, float]) -> None:
+    print(f"  {title}:")
+    for key, value in figures.items():
+        print(f"    {key}: {value:.6g}")
+
+
 def _run_validate(args: argparse.Namespace) -> int:
     run = open_run(args.run)
     if not run.has_table("detections") and not run.has_table("tracks"):
@@ -197,18 +203,14 @@ def _run_validate(args: argparse.Namespace) -> int:
         detections = run.table("detections")
         seen = truth[truth.frame.isin(detections.frame.unique())]
         result = figures(match(detections, seen, diameter, (height, width)), diameter, (height, width))
-        print(f"  detections ({detections.frame.nunique()} frames):")
-        for key, value in result.items():
-            print(f"    {key}: {value:.6g}")
+        _print_figures(f"detections ({detections.frame.nunique()} frames)", result)
     if run.has_table("tracks"):
         tracks = run.table("tracks")
         frames = np.arange(tracks.frame.min(), tracks.frame.max() + 1) if len(tracks) else []
         result = link_figures(
             tracks, truth[truth.frame.isin(frames)], diameter, (height, width), int(run.attrs.get("memory", 0))
         )
-        print(f"  tracks ({tracks.particle.nunique()} tracks):")
-        for key, value in result.items():
-            print(f"    {key}: {value:.6g}")
+        _print_figures(f"tracks ({tracks.particle.nunique()} tracks)", result)
         if len(tracks):
             config = _metrics_config(run)
             window = Window.of_frame(width, height)
@@ -220,9 +222,7 @@ def _run_validate(args: argparse.Namespace) -> int:
                 )
             except ValueError as error:
                 raise InputError(args.run, str(error)) from None
-            print("  structure measures, tracks minus truth:")
-            for key, value in differences.items():
-                print(f"    {key}: {value:.6g}")
+            _print_figures("structure measures, tracks minus truth", differences)
     return 0
 
 

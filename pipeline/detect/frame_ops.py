@@ -302,6 +302,26 @@ def saturation(dtype: np.dtype) -> float:
     return float(np.iinfo(dtype).max) if dtype.kind in "ui" else np.inf
 
 
+TOP_PERCENTILE = 99.9
+"""A response map's level taken as the spheres' peak (:func:`response_peaks`): a high percentile rather than the
+maximum, which a cap at the frame's edge mirrored by a smoothing, or a glint, would set far above the spheres'
+peaks; 0.1 % of a frame lies within the peak of one sphere."""
+
+
+def response_peaks(
+    response: np.ndarray, kernel: np.ndarray, threshold: float, separation: float, factor: int
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Full-frame (x, y) of the local maxima of a map of the frame shrunk by ``factor`` (a smoothed frame, a matched
+    filter's response), at least ``separation`` (shrunk px) apart and above the fraction ``threshold`` of the way
+    from its median to its :data:`TOP_PERCENTILE` th percentile (:func:`peaks`); None for a flat map.
+    ``kernel`` is the separation disk (:func:`separation_kernel`)."""
+    middle, top = percentiles(response, (50.0, TOP_PERCENTILE))
+    if not top > middle:
+        return None
+    dilated = cv2.dilate(response, kernel)
+    return peaks(response, dilated, middle + threshold * (top - middle), separation, factor)
+
+
 def separation_kernel(radius_px: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1, 2 * radius_px + 1))
 

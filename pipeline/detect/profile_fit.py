@@ -38,9 +38,16 @@ import numpy as np
 from scipy.signal import savgol_filter
 
 from pipeline.detect.config import DetectConfig
-from pipeline.detect.frame_ops import levels, neighbours, peaks, percentiles, separation_kernel, shrink, shrink_factor
+from pipeline.detect.frame_ops import (
+    levels,
+    neighbours,
+    response_peaks,
+    separation_kernel,
+    shrink,
+    shrink_factor,
+)
 from pipeline.detect.locator import DETECTION_COLUMNS, Locator
-from pipeline.detect.symmetry import TOP_PERCENTILE, SymmetryLocator, centre_rows
+from pipeline.detect.symmetry import SymmetryLocator, centre_rows
 
 PROFILE_BIN_PX = 0.1
 """Width of the profile's bins in r (px)."""
@@ -370,18 +377,13 @@ class ProfileLocator(Locator):
     def candidates(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
         """Candidate centres (x, y) and the plate level (the shrunk frame's 5th percentile); None for a uniform
         frame. The candidates are the maxima of the shrunk frame's correlation with :meth:`_matched_kernel`, at least
-        ``separation_diameters`` · D apart and above the fraction ``threshold`` of the way from its median to its
-        :data:`pipeline.symmetry.TOP_PERCENTILE` th percentile: the highlight's fine structure keeps two overlapping
+        ``separation_diameters`` · D apart and above the fraction ``threshold`` of the way from its median to its top
+        (:func:`pipeline.detect.frame_ops.response_peaks`): the highlight's fine structure keeps two overlapping
         projections apart where a smoothed frame would merge them."""
         small = shrink(frame, self.factor).astype(np.float32, copy=False)
         response = cv2.filter2D(small, cv2.CV_32F, self.matched, borderType=cv2.BORDER_REFLECT)
-        middle, top = percentiles(response, (50.0, TOP_PERCENTILE))
-        if not top > middle:
-            return None
-        dilated = cv2.dilate(response, self.dilation)
-        level = middle + self.threshold * (top - middle)
-        xs, ys = peaks(response, dilated, level, self.separation, self.factor)
-        return xs, ys, levels(small)[0]
+        found = response_peaks(response, self.dilation, self.threshold, self.separation, self.factor)
+        return None if found is None else (*found, levels(small)[0])
 
     def locate_array(self, frame: np.ndarray) -> np.ndarray:
         """Every sphere of one grey frame as rows (x, y, mass, size, ecc, signal, ep); all finite."""

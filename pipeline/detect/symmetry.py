@@ -39,8 +39,7 @@ from pipeline.detect.frame_ops import (
     levels,
     moments,
     neighbours,
-    peaks,
-    percentiles,
+    response_peaks,
     separation_kernel,
     shrink,
     shrink_factor,
@@ -60,9 +59,6 @@ PATCH_SLACK_PX = 5.0
 """How far a radial-symmetry centre may move from where its pass began (the patch reaches this beyond the mask)."""
 
 PROFILE_BIN_PX = 0.5
-
-TOP_PERCENTILE = 99.9
-"""The smoothed frame's level taken as the spheres' peak, for the candidates' threshold."""
 
 
 @numba.njit(nogil=True, cache=True)
@@ -393,9 +389,9 @@ class SymmetryLocator(Locator):
 
     Candidates are the local maxima of the frame shrunk as for the fast method (D/s ≈ 10 px) and smoothed with a
     Gaussian of σ = D/4, at least ``separation_diameters`` · D apart and above the fraction ``threshold`` of the way
-    from the smoothed frame's median to its :data:`TOP_PERCENTILE` th percentile: a sphere's smoothed image peaks at
-    its centre whatever its look (the disk's plateau, the specular sphere's highlight ring), where the fast method's
-    threshold assumes the disk. Two projections closer than about D give one candidate.
+    from the smoothed frame's median to its top (:func:`pipeline.detect.frame_ops.response_peaks`): a sphere's
+    smoothed image peaks at its centre whatever its look (the disk's plateau, the specular sphere's highlight ring),
+    where the fast method's threshold assumes the disk. Two projections closer than about D give one candidate.
 
     Parameters
     ----------
@@ -434,15 +430,8 @@ class SymmetryLocator(Locator):
         frame."""
         small = shrink(frame, self.factor).astype(np.float32, copy=False)
         smooth = cv2.GaussianBlur(small, (0, 0), self.sigma, borderType=cv2.BORDER_REFLECT)
-        # A high percentile rather than the maximum: a cap at the frame's edge, mirrored by the smoothing, or a glint
-        # would set the maximum far above the spheres' peaks; 0.1 % of the frame is within the peak of one sphere.
-        middle, top = percentiles(smooth, (50.0, TOP_PERCENTILE))
-        if not top > middle:
-            return None
-        dilated = cv2.dilate(smooth, self.kernel)
-        level = middle + self.threshold * (top - middle)
-        xs, ys = peaks(smooth, dilated, level, self.separation, self.factor)
-        return xs, ys, levels(small)[0]
+        found = response_peaks(smooth, self.kernel, self.threshold, self.separation, self.factor)
+        return None if found is None else (*found, levels(small)[0])
 
     def locate_array(self, frame: np.ndarray) -> np.ndarray:
         """Every sphere of one grey frame as rows (x, y, mass, size, ecc, signal, ep); all finite."""

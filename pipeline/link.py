@@ -19,7 +19,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import pandas as pd
@@ -415,6 +415,11 @@ class Tracks:
     table: pd.DataFrame
     config: LinkConfig
     attrs: Mapping[str, Any]
+    stage: ClassVar[str] = "tracks"
+
+    def tables(self) -> dict[str, pd.DataFrame]:
+        """The run file's tables of this stage, by name (:func:`pipeline.store.save`)."""
+        return {"tracks": self.table}
 
     @property
     def search_range_px(self) -> float:
@@ -453,7 +458,10 @@ def link_detections(
     known = getattr(detections, "attrs", {})
     data = to_mapping(config) if isinstance(config, LinkConfig) else dict(config or stage_settings("link"))
     data.update(settings)
-    linking = plan_linking(data, diameter_px or known.get("diameter_px"), fps or known.get("fps"), "the detections")
+    diameter_px, fps = diameter_px or known.get("diameter_px"), fps or known.get("fps")
+    linking = plan_linking(data, diameter_px, fps, "the detections")
     tracks = pd.concat(list(linking.chunks(frames_of(table, "the detections"))), ignore_index=True)
     tracks["length"] = linking.lengths_of(tracks)
-    return Tracks(tracks, linking.config, linking.attrs)
+    attrs = {**linking.attrs, **({"diameter_px": float(diameter_px)} if diameter_px else {})}
+    attrs.update({"fps": float(fps)} if fps else {})
+    return Tracks(tracks, linking.config, attrs)

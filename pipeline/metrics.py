@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numba
 import numpy as np
@@ -540,6 +540,7 @@ class MovieResult:
     masked: dict[str, int]
     config: MetricsConfig
     attrs: dict[str, Any]
+    stage: ClassVar[str] = "metrics"
 
     def tables(self) -> dict[str, pd.DataFrame]:
         """The tables a run file's ``metrics`` group holds, by name."""

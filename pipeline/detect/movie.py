@@ -13,7 +13,7 @@ import dataclasses
 import math
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import pandas as pd
@@ -134,6 +134,11 @@ class Detections:
     notes: tuple[Note, ...]
     attrs: Mapping[str, Any]
     broken: str | None = None
+    stage: ClassVar[str] = "detections"
+
+    def tables(self) -> dict[str, pd.DataFrame]:
+        """The run file's tables of this stage, by name (:func:`pipeline.store.save`)."""
+        return {"detections": self.table}
 
     @property
     def diameter_px(self) -> float:

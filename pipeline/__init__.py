@@ -5,6 +5,7 @@ The stages are one call each, importable from here (imported on first use, so th
 * :func:`detect_movie` — every sphere of every frame of a movie, and what detection decided (D, method, notes);
 * :func:`link_detections` — detections into trajectories;
 * :func:`measure` — the paper's measures of a movie from its tracks (or its ground truth);
+* :func:`run_movie` — all three on one movie;
 * :func:`save` and :func:`open_run` — run files (each stage's result saved as its command saves it).
 
 The package never imports :mod:`synthetic`; the two meet only at the run file's data contract.
@@ -28,6 +29,8 @@ _API = {
     "measure": "pipeline.metrics",
     "MovieResult": "pipeline.metrics",
     "MetricsConfig": "pipeline.metrics",
+    "run_movie": "pipeline.chain",
+    "MovieRun": "pipeline.chain",
     "open_run": "pipeline.store",
     "write_stage": "pipeline.store",
     "save": "pipeline.store",

@@ -123,15 +123,19 @@ def parse_region(text: str | None) -> tuple[tuple[int, int], tuple[int, int]] | 
 
 
 def _run_detect(args: argparse.Namespace) -> int:
+    target = output_path(args.output)
+    _detect_into(target, args, settings_of("detect", args), args.config or "detect.toml")
+    return 0
+
+
+def _detect_into(target: Path, args: argparse.Namespace, settings: dict, source: str) -> None:
+    """Detect ``args.movie`` into the run file ``target`` (streamed), saying its notes and a summary."""
     from pipeline.detect import plan_detection
     from pipeline.readers import parse_frames
 
-    target = output_path(args.output)
     if args.workers is not None and args.workers < 1:
         raise InputError("--workers", f"must be at least 1, not {args.workers}")
     frames, region = parse_frames(args.frames), parse_region(args.region)
-    settings = settings_of("detect", args)
-    source = args.config or "detect.toml"
     plan = plan_detection(
         args.movie,
         settings,
@@ -144,11 +148,10 @@ def _run_detect(args: argparse.Namespace) -> int:
     with plan.movie:
         say_notes(plan.notes, args)
         fingerprint = file_fingerprint(args.movie) if Path(args.movie).is_file() else {}
-        table = StreamedTable(plan.chunks(args.workers, progress_of(args, "detect")))
         write_stage(
             target,
             "detections",
-            {"detections": table},
+            {"detections": StreamedTable(plan.chunks(args.workers, progress_of(args, "detect")))},
             attrs={**plan.attrs, **fingerprint},
             config_toml=to_toml(to_mapping(plan.config)),
             late_attrs=lambda: {"detected_frames": plan.detected_frames},
@@ -159,9 +162,7 @@ def _run_detect(args: argparse.Namespace) -> int:
         )
         raise InputError(plan.broken.source, problem)
     if not args.quiet:
-        rows = plan.detected_rows
-        print(f"detected {rows} spheres in {plan.detected_frames} frames of {args.movie}; wrote {target}")
-    return 0
+        print(f"detected {plan.detected_rows} spheres in {plan.detected_frames} frames of {args.movie}; wrote {target}")
 
 
 def _add_link_arguments(parser: argparse.ArgumentParser) -> None:
@@ -196,7 +197,7 @@ def read_table(path: Path) -> pd.DataFrame:
 
 
 def _run_link(args: argparse.Namespace) -> int:
-    from pipeline.link import frames_of, plan_linking
+    from pipeline.link import frames_of
 
     source = Path(args.input)
     if source.suffix.lower() in TABLE_SUFFIXES:
@@ -212,10 +213,28 @@ def _run_link(args: argparse.Namespace) -> int:
     if args.search_range is not None and not args.search_range > 0:
         raise InputError(source, f"--search-range must be a positive number of px, not {args.search_range}")
     settings = settings_of("link", args, search_range_px=args.search_range, memory=args.memory)
-    diameter, fps = args.diameter_px or known.get("diameter_px"), args.fps or known.get("fps")
+    _link_into(
+        target,
+        frames,
+        args.diameter_px or known.get("diameter_px"),
+        args.fps or known.get("fps"),
+        attrs,
+        settings,
+        source,
+        args,
+    )
+    return 0
+
+
+def _link_into(
+    target: Path, frames, diameter, fps, attrs: dict, settings: dict, source: Path, args: argparse.Namespace
+) -> None:
+    """Link detections (``frames``, as :class:`pipeline.link.Linking` takes them) into the run file ``target``."""
+    from pipeline.link import plan_linking
+
     linking = plan_linking(settings, diameter, fps, source)
     table = StreamedTable(linking.chunks(frames, progress=progress_of(args, "link")), {"length": linking.lengths_of})
-    attrs.update(linking.attrs)
+    attrs = {**attrs, **linking.attrs}
     attrs.update({"diameter_px": float(diameter)} if diameter else {})
     attrs.update({"fps": float(fps)} if fps else {})
     write_stage(target, "tracks", {"tracks": table}, attrs=attrs, config_toml=to_toml(to_mapping(linking.config)))
@@ -225,7 +244,6 @@ def _run_link(args: argparse.Namespace) -> int:
             f"linked {linking.rows} detections in {linking.frames} frames into {linking.tracks} tracks (mean length "
             f"{mean:.1f} frames, search range {linking.tracker.search_range:.2f} px); wrote {target}"
         )
-    return 0
 
 
 def _add_metrics_arguments(parser: argparse.ArgumentParser) -> None:
@@ -264,20 +282,28 @@ def _metrics_input(args: argparse.Namespace) -> tuple[pd.DataFrame, dict, str]:
 
 
 def _run_metrics(args: argparse.Namespace) -> int:
+    table, known, label = _metrics_input(args)
+    target = output_path(args.output or args.input)
+    size = args.window_px or known.get("frame_px") or known.get("sensor_px")
+    phi = args.phi if args.phi is not None else known.get("phi")
+    settings = settings_of("metrics", args)
+    _measure_into(target, table, args.diameter_px or known.get("diameter_px"), size, phi, label, settings, args)
+    return 0
+
+
+def _measure_into(
+    target: Path, table: pd.DataFrame, diameter, size, phi, label: str, settings: dict, args: argparse.Namespace
+) -> None:
+    """Measure ``table`` into the run file ``target``; ``label`` says which table it is."""
     from pipeline.config import build
     from pipeline.metrics import MetricsConfig, measure
 
-    source = Path(args.input)
-    table, known, label = _metrics_input(args)
-    target = output_path(args.output or args.input)
-    config = build(MetricsConfig, settings_of("metrics", args), source=args.config or "metrics.toml")
-    diameter = args.diameter_px or known.get("diameter_px")
-    size = args.window_px or known.get("frame_px") or known.get("sensor_px")
+    source = Path(getattr(args, "input", None) or target)
+    config = build(MetricsConfig, settings, source=args.config or "metrics.toml")
     if not diameter:
         raise InputError(source, "needs the sphere diameter: give --diameter-px D")
     if size is None:
         raise InputError(source, "needs the frame size: give --window-px W H")
-    phi = args.phi if args.phi is not None else known.get("phi")
     try:
         result = measure(table, float(diameter), tuple(size), config, phi=phi)
     except ValueError as error:
@@ -295,6 +321,48 @@ def _run_metrics(args: argparse.Namespace) -> int:
             f"{movie.g_contact_err:.2f}, A/B/C = {movie.frac_a:.3f}/{movie.frac_b:.3f}/{movie.frac_c:.3f}; "
             f"wrote {target}"
         )
+
+
+def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "movie", metavar="MOVIE", help="movie file (.avi .mp4 .mov .cine .tif .h5) or a folder of images"
+    )
+    parser.add_argument("-o", "--output", required=True, metavar="RUN.h5", help="run file to write")
+    parser.add_argument("--phi", type=float, help="filling fraction of the movie, kept beside its measures")
+    parser.add_argument("--diameter-px", type=float, help="sphere diameter in px (default: the movie's, or estimated)")
+    parser.add_argument("--frames", metavar="A:B", help="frame range, e.g. 0:100 (default: all)")
+    parser.add_argument("--region", metavar="X0:X1,Y0:Y1", help="detect only in this region (px)")
+    parser.add_argument(
+        "--method", choices=("fast", "accurate", "profile", "centroid", "radial-symmetry"), help=METHOD_HELP
+    )
+    parser.add_argument("--workers", type=int, metavar="N", help="threads detecting frames (default: one per core)")
+    parser.add_argument("--search-range", type=float, metavar="PX", help="linking: largest displacement per frame")
+    parser.add_argument("--memory", type=int, metavar="K", help="linking: frames a sphere may be missed and re-joined")
+
+
+def _run_run(args: argparse.Namespace) -> int:
+    from pipeline.chain import run_settings
+    from pipeline.config import merge, parse_overrides, read_toml
+
+    target = output_path(args.output)
+    source = args.config or "--set"
+    data = merge(read_toml(args.config) if args.config else {}, parse_overrides(args.overrides))
+    settings = run_settings(data, source)
+    if args.search_range is not None and not args.search_range > 0:
+        raise InputError("--search-range", f"must be a positive number of px, not {args.search_range}")
+    given = (("search_range_px", args.search_range), ("memory", args.memory))
+    link = {key: value for key, value in given if value is not None}
+    _detect_into(target, args, settings["detect"], source)
+    run = open_run(target)
+    known = run.attrs
+    frames = run.frames("detections", ["x", "y"])
+    _link_into(
+        target, frames, known.get("diameter_px"), known.get("fps"), {}, {**settings["link"], **link}, target, args
+    )
+    tracks, known = open_run(target).table("tracks"), open_run(target).attrs
+    _measure_into(
+        target, tracks, known["diameter_px"], known["frame_px"], args.phi, "tracks", settings["metrics"], args
+    )
     return 0
 
 
@@ -307,6 +375,7 @@ COMMANDS = (
         _add_metrics_arguments,
         _run_metrics,
     ),
+    Command("run", "detect, link and measure one movie into one run file", _add_run_arguments, _run_run),
     Command("info", "show what a run file holds: attributes, stages, tables", _add_info_arguments, _run_info, False),
     Command("export", "write one table of a run file to CSV or Parquet", _add_export_arguments, _run_export, False),
 )

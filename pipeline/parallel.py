@@ -27,8 +27,8 @@ def ordered_map(
     """``function`` of each item on ``workers`` threads, yielded in the order of ``items``.
 
     Items are drawn from ``items`` in the calling thread (a movie decodes there, beside the workers) and handed to
-    the workers ``batch`` at a time: a task per item costs a thread hand-over per frame (on two cores the fast
-    detector ran 14 % slower so). At most ``lookahead`` × ``workers`` batches are in flight, so memory stays
+    the workers ``batch`` at a time: a task per item costs a thread hand-over per frame, which is a noticeable
+    part of a fast detector's frame. At most ``lookahead`` × ``workers`` batches are in flight, so memory stays
     bounded. If drawing an item raises, the results of the items drawn before it are yielded first, then the error
     is raised.
     """

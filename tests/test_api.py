@@ -160,3 +160,44 @@ def test_a_regular_install_runs_detect_from_a_folder_outside_the_source_tree(tmp
     result = subprocess.run(detect, cwd=elsewhere, env=environment, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr
     assert open_run(elsewhere / "run.h5").table("detections").frame.nunique() == 2
+
+
+def test_run_gives_what_the_three_commands_give_and_run_movie_the_same(tmp_path, movie):
+    """``grainpipe run`` is detect → link → metrics in one command; ``pipeline.run_movie`` is it in one call."""
+    stages, chained = tmp_path / "stages.h5", tmp_path / "run.h5"
+    options = ["--diameter-px", "40.65", "--quiet"]
+    assert main(["detect", str(movie[1]), "-o", str(stages), *options]) == 0
+    assert main(["link", str(stages), "--quiet", "--memory", "1"]) == 0
+    assert main(["metrics", str(stages), "--quiet", "--phi", "0.72"]) == 0
+    run = ["run", str(movie[1]), "-o", str(chained), "--phi", "0.72", "--set", "link.memory=1", *options]
+    assert main(run) == 0
+    one, other = open_run(stages), open_run(chained)
+    assert one.tables() == other.tables()
+    assert all(one.table(name).equals(other.table(name)) for name in one.tables())
+
+    result = pipeline.run_movie(movie[1], {"link": {"memory": 1}}, diameter_px=40.65, phi=0.72)
+    assert result.detections.table.equals(other.table("detections"))
+    assert result.tracks.table.equals(other.table("tracks"))
+    assert result.metrics.movie_metrics.equals(other.table("movie_metrics"))
+    assert float(result.metrics.movie_metrics.phi.iloc[0]) == 0.72
+
+
+def test_run_refuses_a_configuration_table_that_names_no_stage(tmp_path, movie):
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from pipeline.cli import entry; entry()",
+            "run",
+            str(movie[1]),
+            "-o",
+            str(tmp_path / "run.h5"),
+            "--set",
+            "linking.memory=1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 2 and result.stderr.count("\n") == 1
+    assert "unknown table 'linking'" in result.stderr and not (tmp_path / "run.h5").exists()

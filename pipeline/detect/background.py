@@ -153,8 +153,8 @@ def estimate_plate(frames: Callable[[], Iterable[np.ndarray]], locator: FastLoca
     or None where the plate is even within its noise or too little of it is seen.
 
     A static background estimate that knows where the spheres are: with T_f(x, y) the plate's transmittance through
-    the spheres ``locator`` finds in frame f (:func:`pipeline.edge_fit.transmittance`), each pixel is modelled as
-    I_f = a (1 − T_f) + p T_f over the frames, a the spheres' brightness there and p the plate's, and (a, p) is
+    the spheres ``locator`` finds in frame f (:func:`~pipeline.detect.frame_ops.transmittance`), each pixel is modelled
+    as I_f = a (1 − T_f) + p T_f over the frames, a the spheres' brightness there and p the plate's, and (a, p) is
     solved by linear least squares per pixel — the spheres move, the plate does not, so a pixel half covered in some
     frames and bare in others tells both. A second pass leaves out the views that miss this model by more than
     :data:`PLATE_OUTLIER` times the noise. A level far from the plate's median (:data:`PLATE_PLAUSIBLE`) is a

@@ -154,7 +154,7 @@ def outline_radius(profile: RadialProfile) -> float | None:
 def estimate_outline_diameter(frame: np.ndarray, separation_diameters: float, threshold: float) -> float | None:
     """D in px from the outline of the spheres' mean image, for looks other than a bright disk: a first D from
     their spacing (:func:`spacing_px` / :data:`SPACING_TO_DIAMETER`), then :data:`OUTLINE_ROUNDS` times the
-    radial-symmetry centres for that D (:class:`pipeline.symmetry.SymmetryLocator`), their profile out to 0.75 ×
+    radial-symmetry centres for that D (:class:`pipeline.detect.symmetry.SymmetryLocator`), their profile out to 0.75 ×
     the spacing, and D = 2 × its :func:`outline_radius`. None where the frame shows no spacing or no outline, or one
     wider than :data:`OUTLINE_MAX_SPACINGS` spacings."""
     spacing = spacing_px(frame)

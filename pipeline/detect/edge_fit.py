@@ -14,24 +14,25 @@ pixels instead of the whole frame, and all the work is in compiled loops over th
    symmetric about the centre's x (a chord's midpoint lies on the perpendicular through the centre whatever the row),
    likewise along columns for y; where the frame's edge or a touching neighbour hides one crossing, or an
    overlapping one moves it (the chord is not 2√(R² − d²) long), the crossing nearer the start and the known
-   half-length √(R² − d²) give the centre. After two rounds the start lies a median 0.06 px from the centre
-   (paper window, φ = 0.72). Where the chords bring two candidates within R of each other, one was pulled onto an
+   half-length √(R² − d²) give the centre; two rounds bring the start within a small fraction of a pixel, where
+   the Gauss–Newton steps converge. Where the chords bring two candidates within R of each other, one was pulled onto an
    overlapping neighbour's image: it goes back to its candidate and gets :data:`HELD_STEPS` more steps
    (:func:`keep_apart`). Caps of spheres whose centre lies beyond the frame's edge are added from the runs of
    bright pixels along the edge (:func:`border_caps`).
 3. **Fit.** Each pixel is the plate B m(x, y) with the spheres near it composited over it from the farthest to the
    nearest, C ← A_n α_n + (1 − α_n) C, α the pixel-area average of I (the 2-D box of variance 1/12 px² per axis, to
    second order: α = I + (I″ + I′/r)/24), tabulated in r², A_n a sphere's peak and m the plate map of
-   :func:`pipeline.detect.estimate_plate` (1 on an even plate). In the plane all spheres lie at one depth; with
-   ``fit_size`` (out of the plane), the sphere with the larger image lies nearer the camera and hides the other
-   where they overlap. For one sphere with its neighbours held, the pixel is E + T_a [A α + (B P + E_b)(1 − α)]
-   (:func:`gather`): T_a and E the transmittance and light of the neighbours in front, P and E_b the plate seen
-   through those behind and their light — for equally bright neighbours in one plane, A − (A − B m) Π (1 − α_n).
+   :func:`pipeline.detect.background.estimate_plate` (1 on an even plate). In the plane all spheres lie at one
+   depth; with ``fit_size`` (out of the plane), the sphere with the larger image lies nearer the camera and hides
+   the other where they overlap. For one sphere with its neighbours held, the pixel is
+   E + T_a [A α + (B P + E_b)(1 − α)] (:func:`gather`): T_a and E the transmittance and light of the neighbours in
+   front, P and E_b the plate seen through those behind and their light — for equally bright neighbours in one
+   plane, A − (A − B m) Π (1 − α_n).
    Each Gauss–Newton step gathers every sphere's annulus with its neighbours at their centres, sizes and peaks as
    they stand, those that stepped already in this sweep at their new ones (Gauss–Seidel), then solves the normal
    equations of its centre, its peak A and its local plate level B (which absorbs slow illumination gradients) —
    and, with ``fit_size``, of its apparent radius, about which its annulus is then taken. Steps are clipped to 1 px;
-   all but the last use about :data:`COARSE_ROWS` rows, and the last every ``last_stride``-th (the accuracy knob)
+   all but the last use about :data:`COARSE_ROWS` rows, and the last every ``fast_last_stride``-th (the accuracy knob)
    and narrows the annulus to :data:`FINE_HALF_WIDTH_PX` about a centre that is already close. A fit that failed
    from its chord start (in a cluster of overlapping projections a chord may cross other spheres' edges)
    starts again from its candidate.
@@ -93,8 +94,8 @@ FINE_HALF_WIDTH_PX = 1.0
 
 FINE_AFTER_STEP_PX = 0.5
 """Half width of the annulus of the last step, for a centre whose step before moved it less than
-:data:`FINE_AFTER_STEP_PX`: it holds 79 % of the 2-px annulus's position information (the error grew by 10–13 % on
-the validation movies) in half its pixels. A centre still further off (a cap at the frame's edge, a start beside an
+:data:`FINE_AFTER_STEP_PX`: it holds 79 % of the 2-px annulus's position information (for w = 1.5 px) in half its
+pixels. A centre still further off (a cap at the frame's edge, a start beside an
 overlapping neighbour) would see its edge leave so narrow an annulus, and keeps the full one."""
 
 CHORD_TOLERANCE_RADII = 0.5

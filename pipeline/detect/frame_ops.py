@@ -127,9 +127,8 @@ def neighbours(xs, ys, reach):  # pragma: no cover - compiled
 @numba.njit(nogil=True, cache=True, fastmath=True)
 def moments(image, xs, ys, plates, radius):  # pragma: no cover - compiled
     """Radius of gyration and eccentricity of the plate-subtracted brightness (clipped at 0) within ``radius``,
-    from every other row and column: descriptive columns, which a quarter of the pixels gives closely enough (on the
-    paper window at φ = 0.72, the size within 0.5 % of all pixels' and the eccentricity, about 0.004 for these round
-    images, within 0.003). Each row is taken between its ends on the circle, so that no pixel is tested."""
+    from every other row and column: descriptive columns, which a quarter of the pixels gives closely enough for a
+    disk of tens of pixels. Each row is taken between its ends on the circle, so that no pixel is tested."""
     height, width = image.shape
     count = xs.shape[0]
     size = np.full(count, np.nan)

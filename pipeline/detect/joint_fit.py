@@ -37,8 +37,7 @@ from pipeline.particle_model import TAIL, Look, build_templates, composite, lerp
 MISSING_GAIN = 0.02
 """A start for a sphere the model lacks must remove at least this fraction of the squared residual a whole sphere
 on the plate would (:meth:`JointFitLocator.missing`): a cap whose centre lies 0.9 R beyond the frame's edge shows
-about that much. Caps left out pull their neighbours' fits and so the estimate of D: at 0.1 it came out 0.06 px
-low on the paper window at φ = 0.72 and 0.17 px low at 0.80 (D = 40.65 px), at 0.02 within 0.01 and 0.04."""
+about that much. Caps left out pull their neighbours' fits and so bias the estimate of D low."""
 
 
 @numba.njit(nogil=True, cache=True, fastmath=True)

@@ -6,8 +6,8 @@ neighbour in the plane reaches (one in contact covers only r ≥ R, and its edge
 sphere is fitted alone, on its disk of radius R − m, with m = :data:`FIT_MARGIN_EDGE_WIDTHS` · w:
 
 1. **Profile** (:func:`measure_profile`, once per movie): on its first frame, the radial-symmetry centres
-   (:mod:`pipeline.symmetry`, R. Parthasarathy, Nat. Methods 9, 724 (2012)) of its spheres; the mean brightness of
-   the pixels of each sphere's Voronoi cell in bins of :data:`PROFILE_BIN_PX` of their distance from its centre,
+   (:mod:`~pipeline.detect.symmetry`, R. Parthasarathy, Nat. Methods 9, 724 (2012)) of its spheres; the mean brightness
+   of the pixels of each sphere's Voronoi cell in bins of :data:`PROFILE_BIN_PX` of their distance from its centre,
    lightly smoothed (Savitzky–Golay) — the pixel-averaged image of the mean sphere, as the camera samples it. The
    centres are then fitted with it and the profile measured again about them (:data:`PROFILE_ROUNDS` in all).
 2. **Candidates** (:meth:`ProfileLocator.candidates`): maxima of the frame shrunk as for the fast method (D/s ≈

@@ -15,7 +15,7 @@ model fit, which models the neighbours.
   gradient over its distance from the previous centre), repeated :data:`SYMMETRY_ROUNDS` times about the new centre.
   The gradient at the corner of four pixels is that of the bilinear patch through them, averaged over the 3 × 3
   corners around it that lie in the cell (Parthasarathy's smoothing, without which the flat interior's noise
-  scatters the centre 12 times the Cramér–Rao bound instead of 1.7 times, isolated disk with noise).
+  scatters the centre far more).
 
 ``ep`` is the first-order propagation of pixel noise through each estimator with the mask and weights held fixed:
 Var(c) = σ̂² Σ_p (∂c/∂I_p)², σ̂² the variance of the sphere's pixels within R about their azimuthal mean profile

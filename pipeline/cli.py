@@ -20,7 +20,19 @@ from pipeline.command import Command
 from pipeline.errors import InputError
 
 ENTRY_POINT_GROUP = "grainpipe.commands"
-COMMAND_ORDER = ("simulate", "render", "detect", "link", "metrics", "run", "validate", "bench", "export", "info")
+COMMAND_ORDER = (
+    "simulate",
+    "render",
+    "detect",
+    "link",
+    "metrics",
+    "curve",
+    "run",
+    "validate",
+    "bench",
+    "export",
+    "info",
+)
 
 
 class _Parser(argparse.ArgumentParser):

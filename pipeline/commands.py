@@ -366,6 +366,61 @@ def _run_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_curve_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("runs", nargs="+", metavar="RUN.h5", help="measured run files, one per movie")
+    parser.add_argument(
+        "-o", "--output", required=True, metavar="RESULTS", help="folder for curve.csv, curve.h5, phase_points.csv"
+    )
+    parser.add_argument(
+        "--replicates", type=int, default=400, help="bootstrap replicates of the phase points (default 400)"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (default 0)")
+
+
+def _run_curve(args: argparse.Namespace) -> int:
+    from pipeline.curve import movie_series, phase_points, phi_curve
+    from pipeline.store import write_tables
+
+    folder = Path(args.output)
+    if folder.exists() and not folder.is_dir():
+        raise InputError(folder, "is a file; give a folder for the results")
+    if args.replicates < 1:
+        raise InputError("--replicates", f"must be at least 1, not {args.replicates}")
+    movies = [movie_series(open_run(path)) for path in args.runs]
+    phis = [movie.phi for movie in movies]
+    if len(set(phis)) < len(phis):
+        twice = sorted({phi for phi in phis if phis.count(phi) > 1})
+        raise InputError(args.runs[phis.index(twice[0])], f"φ = {twice[0]:g} is given by more than one movie")
+    folder.mkdir(parents=True, exist_ok=True)
+    output_path(folder / "curve.csv")
+    curve, points = phi_curve(movies), phase_points(movies, args.replicates, args.seed)
+    _write_csv(curve, folder / "curve.csv")
+    _write_csv(points, folder / "phase_points.csv")
+    numbers = curve.drop(columns="movie")
+    write_tables(
+        folder / "curve.h5",
+        {"curve": numbers, "phase_points": points.drop(columns=["point", "kind"])},
+        {"movies": [str(path) for path in curve.movie], "points": list(points.point)},
+    )
+    if not args.quiet:
+        print(f"φ-curve of {len(curve)} movies, φ = {curve.phi.min():g}–{curve.phi.max():g}; wrote {folder}")
+        for row in points.itertuples():
+            print(f"  {row.point}: {row.phi:.3f} [{row.low:.3f}, {row.high:.3f}] (paper {row.paper})")
+    return 0
+
+
+def _write_csv(table: pd.DataFrame, target: Path) -> None:
+    """A table written to CSV atomically."""
+    descriptor, temporary = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    os.close(descriptor)
+    try:
+        table.to_csv(temporary, index=False)
+        publish(temporary, target)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
 COMMANDS = (
     Command("detect", "find and fit every sphere in every frame of a movie", _add_detect_arguments, _run_detect),
     Command("link", "link detections into trajectories (tracks table)", _add_link_arguments, _run_link),
@@ -375,6 +430,7 @@ COMMANDS = (
         _add_metrics_arguments,
         _run_metrics,
     ),
+    Command("curve", "φ-curves and phase points of a set of measured movies", _add_curve_arguments, _run_curve, False),
     Command("run", "detect, link and measure one movie into one run file", _add_run_arguments, _run_run),
     Command("info", "show what a run file holds: attributes, stages, tables", _add_info_arguments, _run_info, False),
     Command("export", "write one table of a run file to CSV or Parquet", _add_export_arguments, _run_export, False),

@@ -355,3 +355,33 @@ def save(path: str | os.PathLike[str], result: Any) -> None:
 
     config_toml = to_toml(to_mapping(result.config))
     write_stage(path, result.stage, result.tables(), attrs=result.attrs, config_toml=config_toml)
+
+
+def write_tables(path: str | os.PathLike[str], tables: Mapping[str, pd.DataFrame], attrs: Mapping[str, Any]) -> None:
+    """Write a results file (not a run file: a φ-curve and its phase points, say) atomically: one group per table, as
+    in a run file, and root attributes.
+
+    Raises
+    ------
+    InputError
+        If the folder cannot be written.
+    """
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    try:
+        descriptor, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    except OSError as error:
+        raise InputError(path, f"cannot write here ({error.strerror})") from None
+    os.close(descriptor)
+    try:
+        with h5py.File(temporary, "w") as out:
+            out.attrs["schema_version"] = SCHEMA_VERSION
+            out.attrs["package_version"] = __version__
+            for key, value in attrs.items():
+                out.attrs[key] = value
+            for name, frame in tables.items():
+                _write_table(out.create_group(name), frame)
+        publish(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise

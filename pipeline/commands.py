@@ -7,10 +7,8 @@ or a sweep worker makes), stores what it returns and prints a summary; the stage
 from __future__ import annotations
 
 import argparse
-import os
 import re
 import sys
-import tempfile
 from pathlib import Path
 
 import pandas as pd
@@ -19,7 +17,7 @@ from pipeline.command import Command, output_path, progress_of, say_notes, setti
 from pipeline.config import to_mapping, to_toml
 from pipeline.errors import InputError
 from pipeline.parallel import default_workers
-from pipeline.store import CONFIG_ATTR_PREFIX, StreamedTable, file_fingerprint, open_run, publish, write_stage
+from pipeline.store import CONFIG_ATTR_PREFIX, StreamedTable, file_fingerprint, open_run, write_stage, write_table_file
 
 TABLE_SUFFIXES = (".csv", ".parquet")
 METHOD_HELP = (
@@ -62,17 +60,7 @@ def _run_export(args: argparse.Namespace) -> int:
     if suffix not in TABLE_SUFFIXES:
         raise InputError(target, "export writes .csv or .parquet files")
     frame = open_run(args.run).table(args.table)
-    descriptor, temporary = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(descriptor)
-    try:
-        if suffix == ".csv":
-            frame.to_csv(temporary, index=False)
-        else:
-            frame.to_parquet(temporary, index=False)
-        publish(temporary, target)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+    write_table_file(frame, target)
     if not args.quiet:
         print(f"wrote {len(frame)} rows of '{args.table}' to {target}")
     return 0
@@ -378,47 +366,16 @@ def _add_curve_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_curve(args: argparse.Namespace) -> int:
-    from pipeline.curve import movie_series, phase_points, phi_curve
-    from pipeline.store import write_tables
+    from pipeline.curve import write_curve
 
-    folder = Path(args.output)
-    if folder.exists() and not folder.is_dir():
-        raise InputError(folder, "is a file; give a folder for the results")
     if args.replicates < 1:
         raise InputError("--replicates", f"must be at least 1, not {args.replicates}")
-    movies = [movie_series(open_run(path)) for path in args.runs]
-    phis = [movie.phi for movie in movies]
-    if len(set(phis)) < len(phis):
-        twice = sorted({phi for phi in phis if phis.count(phi) > 1})
-        raise InputError(args.runs[phis.index(twice[0])], f"φ = {twice[0]:g} is given by more than one movie")
-    folder.mkdir(parents=True, exist_ok=True)
-    output_path(folder / "curve.csv")
-    curve, points = phi_curve(movies), phase_points(movies, args.replicates, args.seed)
-    _write_csv(curve, folder / "curve.csv")
-    _write_csv(points, folder / "phase_points.csv")
-    numbers = curve.drop(columns="movie")
-    write_tables(
-        folder / "curve.h5",
-        {"curve": numbers, "phase_points": points.drop(columns=["point", "kind"])},
-        {"movies": [str(path) for path in curve.movie], "points": list(points.point)},
-    )
+    curve, points = write_curve(args.runs, Path(args.output), args.replicates, args.seed)
     if not args.quiet:
-        print(f"φ-curve of {len(curve)} movies, φ = {curve.phi.min():g}–{curve.phi.max():g}; wrote {folder}")
+        print(f"φ-curve of {len(curve)} movies, φ = {curve.phi.min():g}–{curve.phi.max():g}; wrote {args.output}")
         for row in points.itertuples():
             print(f"  {row.point}: {row.phi:.3f} [{row.low:.3f}, {row.high:.3f}] (paper {row.paper})")
     return 0
-
-
-def _write_csv(table: pd.DataFrame, target: Path) -> None:
-    """A table written to CSV atomically."""
-    descriptor, temporary = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(descriptor)
-    try:
-        table.to_csv(temporary, index=False)
-        publish(temporary, target)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
 
 
 COMMANDS = (

@@ -16,8 +16,10 @@ time blocks within each movie — this project's method; the paper gives no inte
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -25,7 +27,7 @@ import pandas as pd
 from pipeline.config import parse_toml
 from pipeline.errors import InputError
 from pipeline.metrics import correlated_error
-from pipeline.store import RunFile
+from pipeline.store import RunFile, open_run, write_table_file, write_tables
 
 CURVE_MEASURES = ("psi6", "frac_a", "frac_b", "frac_c", "g_contact")
 """The per-frame measures whose means, errors and effective frame counts the curve carries (γ_m comes from tracks)."""
@@ -78,7 +80,9 @@ def phi_curve(movies: Sequence[MovieSeries]) -> pd.DataFrame:
 
 def _line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     """Least-squares (intercept, slope) of y on x; NaN where every x is the same (a bootstrap may draw one movie
-    twice)."""
+    twice), or for fewer than two points."""
+    if len(x) < 2:
+        return math.nan, math.nan
     centre = x.mean()
     spread = float(np.sum((x - centre) ** 2))
     if not spread > 0:
@@ -279,3 +283,30 @@ def movie_series(run: RunFile) -> MovieSeries:
     diameter = float(run.attrs["diameter_px"])
     area = (width / diameter - 2 * margin) * (height / diameter - 2 * margin)
     return MovieSeries(phi, movie, run.table("frame_metrics"), area, str(run.path))
+
+
+def write_curve(
+    runs: Sequence[str | os.PathLike[str]], folder: Path, replicates: int = BOOTSTRAP_REPLICATES, seed: int = 0
+) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The φ-curve and phase points of measured run files, written to ``folder`` as ``curve.csv``,
+    ``phase_points.csv`` and both in ``curve.h5`` (each file atomically); returns both tables.
+
+    Raises
+    ------
+    InputError
+        If a run has no measures or no φ, two runs give the same φ, or the folder cannot be written.
+    """
+    if folder.exists() and not folder.is_dir():
+        raise InputError(folder, "is a file; give a folder for the results")
+    movies = [movie_series(open_run(path)) for path in runs]
+    phis = [movie.phi for movie in movies]
+    twice = sorted({phi for phi in phis if phis.count(phi) > 1})
+    if twice:
+        raise InputError(runs[phis.index(twice[0])], f"φ = {twice[0]:g} is given by more than one movie")
+    curve, points = phi_curve(movies), phase_points(movies, replicates, seed)
+    folder.mkdir(parents=True, exist_ok=True)
+    write_table_file(curve, folder / "curve.csv")
+    write_table_file(points, folder / "phase_points.csv")
+    tables = {"curve": curve.drop(columns="movie"), "phase_points": points.drop(columns=["point", "kind"])}
+    write_tables(folder / "curve.h5", tables, {"movies": list(curve.movie), "points": list(points.point)})
+    return curve, points

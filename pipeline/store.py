@@ -385,3 +385,24 @@ def write_tables(path: str | os.PathLike[str], tables: Mapping[str, pd.DataFrame
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
         raise
+
+
+def write_table_file(table: pd.DataFrame, path: str | os.PathLike[str]) -> None:
+    """A table written to CSV or, for a ``.parquet`` path, Parquet, atomically (an interrupted write leaves the
+    previous file as it was)."""
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    try:
+        descriptor, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    except OSError as error:
+        raise InputError(path, f"cannot write here ({error.strerror})") from None
+    os.close(descriptor)
+    try:
+        if path.suffix.lower() == ".parquet":
+            table.to_parquet(temporary, index=False)
+        else:
+            table.to_csv(temporary, index=False)
+        publish(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise

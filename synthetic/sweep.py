@@ -1,0 +1,258 @@
+"""A whole φ sweep in one command: every movie through every stage on Dask, then the φ-curve (``grainpipe sweep``).
+
+A sweep file (TOML) is either synthetic — a ``scene``, the ``phi`` values to simulate and the ``frames`` of each
+movie: simulate → render (in memory) → detect → link → measure — or recorded — ``[[movie]]`` tables with a ``path``
+and its ``phi``: detect → link → measure. Either may carry ``[detect]``, ``[link]`` and ``[metrics]`` tables over
+those stages' defaults, and a synthetic one ``set``, a list of ``key=value`` changes to its scene.
+
+Each movie is one Dask task with a stable key (its φ), run on a LocalCluster of processes by default or on an
+existing cluster by address. A task writes its run file beside its final name and moves it into place when it is
+complete, so a run file under ``DIR/runs/`` is either complete or absent: ``--resume`` skips the complete ones, and a
+task whose worker dies mid-movie is rerun elsewhere without duplicate or missing rows. A synthetic movie's truth is
+measured too (``DIR/truth/``), so that the φ-curve from the video path stands beside the one from the truth. The
+curve and its phase points go to ``DIR/results/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pipeline.command import Command, output_path
+from pipeline.config import read_toml
+from pipeline.errors import InputError
+from synthetic.scene import DENSEST_PACKING, scene_path
+
+SWEEP_KEYS = {"scene", "phi", "frames", "seed", "set", "movie", "detect", "link", "metrics"}
+
+
+@dataclass(frozen=True)
+class MovieTask:
+    """One movie of a sweep: its φ, and either a scene to simulate (with the changes ``set``) or a recorded path."""
+
+    phi: float
+    scene: str | None = None
+    changes: tuple[str, ...] = ()
+    path: str | None = None
+    config: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def key(self) -> str:
+        """The task's stable key and its run file's name."""
+        return f"phi_{self.phi:.4f}"
+
+
+def read_sweep(path: str | os.PathLike[str]) -> list[MovieTask]:
+    """The movies of a sweep file, checked before any work (module docstring).
+
+    Raises
+    ------
+    InputError
+        For an unknown key, a sweep that is neither synthetic nor recorded, a φ outside (0, π/(2√3)), the same φ
+        twice, or a recorded movie that does not exist.
+    """
+    data = read_toml(path)
+    unknown = sorted(set(data) - SWEEP_KEYS)
+    if unknown:
+        raise InputError(path, f"unknown key '{unknown[0]}' (known here: {', '.join(sorted(SWEEP_KEYS))})")
+    config = {name: data[name] for name in ("detect", "link", "metrics") if name in data}
+    if ("scene" in data) == ("movie" in data):
+        raise InputError(
+            path, "a sweep names either a scene (with phi and frames) or [[movie]] tables with path and phi"
+        )
+    if "scene" in data:
+        phis = data.get("phi")
+        if not isinstance(phis, list) or not phis:
+            raise InputError(path, "'phi' must be a list of filling fractions")
+        frames, seed = data.get("frames"), data.get("seed", 0)
+        changes = [*data.get("set", []), *([f"run.frames={frames}"] if frames else []), f"seed={seed}"]
+        if not scene_path(data["scene"]).is_file():
+            raise InputError(path, f"scene '{data['scene']}' is neither a file nor a scene shipped with grainpipe")
+        tasks = [
+            MovieTask(_phi(value, path), scene=str(data["scene"]), changes=tuple(changes), config=config)
+            for value in phis
+        ]
+    else:
+        if not isinstance(data["movie"], list):
+            raise InputError(path, "'movie' must be [[movie]] tables with path and phi")
+        tasks = []
+        for entry in data["movie"]:
+            if not isinstance(entry, dict) or set(entry) != {"path", "phi"}:
+                raise InputError(path, "each [[movie]] table holds exactly path and phi")
+            movie = Path(entry["path"])
+            movie = movie if movie.is_absolute() else Path(path).parent / movie
+            if not movie.exists():
+                raise InputError(path, f"movie {entry['path']} does not exist")
+            tasks.append(MovieTask(_phi(entry["phi"], path), path=str(movie), config=config))
+    phis = [task.phi for task in tasks]
+    twice = sorted({phi for phi in phis if phis.count(phi) > 1})
+    if twice:
+        raise InputError(path, f"φ = {twice[0]:g} is given more than once")
+    return sorted(tasks, key=lambda task: task.phi)
+
+
+def _phi(value: Any, path: str | os.PathLike[str]) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < DENSEST_PACKING:
+        raise InputError(path, f"φ = {value!r} is not a filling fraction in (0, π/(2√3) = {DENSEST_PACKING:.4f})")
+    return float(value)
+
+
+def run_task(task: MovieTask, folder: str, detect_workers: int) -> str:
+    """One movie of a sweep into ``folder/runs/<key>.h5`` (and, synthetic, its truth's measures into
+    ``folder/truth/<key>.h5``), each written beside its name and moved into place when complete; returns the
+    run file's path. This is what a Dask worker runs."""
+    from pipeline.chain import run_movie, run_settings
+    from pipeline.config import build
+    from pipeline.metrics import MetricsConfig, measure
+    from pipeline.readers import ArrayMovie
+    from pipeline.store import save, write_stage
+
+    runs, truths = Path(folder, "runs"), Path(folder, "truth")
+    target = runs / f"{task.key}.h5"
+    if task.path is not None:
+        result = run_movie(task.path, task.config, phi=task.phi, workers=detect_workers)
+        _atomically(target, lambda temporary: result.save(temporary))
+        return str(target)
+    from synthetic.render import render_movie
+    from synthetic.scene import load_scene
+    from synthetic.simulate import simulate
+
+    scene = load_scene(task.scene, overrides=[*task.changes, f"particles.phi={task.phi}"])
+    simulation = simulate(scene)
+    frames: list = []
+    truth = render_movie(simulation.truth, scene, frames.append, with_crlb=False)
+    result = run_movie(
+        ArrayMovie(frames, fps=scene.camera.fps, name=task.key), task.config, phi=task.phi, workers=detect_workers
+    )
+    attrs = {**simulation.attrs, "diameter_px": scene.diameter_px, "mm_per_px": scene.mm_per_px}
+
+    def with_truth(temporary: Path) -> None:
+        write_stage(temporary, "truth", {"truth": truth}, attrs=attrs, config_toml=scene.to_toml())
+        result.save(temporary)
+
+    _atomically(target, with_truth)
+    config = build(MetricsConfig, run_settings(task.config)["metrics"], source="metrics.toml")
+    from_truth = measure(truth, scene.diameter_px, tuple(scene.camera.sensor_px), config, phi=task.phi)
+    _atomically(truths / f"{task.key}.h5", lambda temporary: save(temporary, from_truth))
+    return str(target)
+
+
+def _atomically(target: Path, write) -> None:
+    """``write(temporary)`` into a file beside ``target``, moved onto it only once it is complete."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    descriptor, name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    os.close(descriptor)
+    temporary = Path(name)
+    temporary.unlink()
+    try:
+        write(temporary)
+        os.replace(temporary, target)
+    finally:
+        temporary.unlink(missing_ok=True)
+
+
+def complete(path: Path) -> bool:
+    """Whether a run file exists and holds its movie's measures (what a finished task leaves)."""
+    from pipeline.store import open_run
+
+    try:
+        return path.is_file() and open_run(path).has_table("movie_metrics")
+    except InputError:
+        return False
+
+
+def run_sweep(
+    tasks: list[MovieTask], folder: Path, workers: int | None, scheduler: str | None, resume: bool, say=print
+) -> list[Path]:
+    """Every task not already complete (with ``resume``) on Dask — in this process (``workers`` 0), a LocalCluster
+    of ``workers`` processes (default one per core, at most one per movie), or the cluster at ``scheduler`` — and
+    the run files of all of them, in φ order."""
+    pending = [task for task in tasks if not (resume and complete(folder / "runs" / f"{task.key}.h5"))]
+    if resume and len(pending) < len(tasks):
+        say(f"resume: {len(tasks) - len(pending)} of {len(tasks)} movies are complete; running {len(pending)}")
+    cores = os.cpu_count() or 1
+    if workers == 0 or not pending:
+        for done, task in enumerate(pending, 1):
+            run_task(task, str(folder), cores)
+            say(f"movie {done}/{len(pending)} done: φ = {task.phi:g}")
+        return [folder / "runs" / f"{task.key}.h5" for task in tasks]
+    from dask.distributed import Client, LocalCluster, as_completed
+
+    processes = workers or max(1, min(cores, len(pending)))
+    cluster = (
+        None
+        if scheduler
+        else LocalCluster(
+            n_workers=processes, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=50
+        )
+    )
+    with Client(scheduler or cluster) as client:
+        threads = max(1, cores // max(1, len(client.scheduler_info()["workers"])))
+        futures = [client.submit(run_task, task, str(folder), threads, key=task.key, pure=False) for task in pending]
+        for done, future in enumerate(as_completed(futures), 1):
+            future.result()
+            say(f"movie {done}/{len(pending)} done: {future.key}")
+    if cluster is not None:
+        cluster.close()
+    return [folder / "runs" / f"{task.key}.h5" for task in tasks]
+
+
+def _add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("sweep", metavar="SWEEP.toml", help="sweep file (e.g. configs/sweeps/quick.toml, or 'quick')")
+    parser.add_argument("-o", "--output", required=True, metavar="DIR", help="folder for the run files and results")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument(
+        "--workers", type=int, metavar="N", help="local worker processes (default: one per core; 0: in this process)"
+    )
+    where.add_argument(
+        "--scheduler", metavar="ADDRESS", help="an existing Dask cluster's scheduler, e.g. tcp://host:8786"
+    )
+    parser.add_argument("--resume", action="store_true", help="skip the movies whose run files are complete")
+    parser.add_argument("--replicates", type=int, default=400, help="bootstrap replicates of the phase points")
+
+
+def sweep_file(text: str) -> Path:
+    """A sweep file: the path, or the name of a sweep shipped with grainpipe (``quick``, ``paper``)."""
+    from pipeline.config import defaults_folder
+
+    path = Path(text)
+    shipped = defaults_folder() / "sweeps" / (path.name if path.suffix else f"{path.name}.toml")
+    return path if path.exists() or path.parent != Path(".") or not shipped.is_file() else shipped
+
+
+def _run_sweep(args: argparse.Namespace) -> int:
+    from pipeline.curve import write_curve
+
+    path = sweep_file(args.sweep)
+    tasks = read_sweep(path)
+    folder = Path(args.output)
+    if folder.exists() and not folder.is_dir():
+        raise InputError(folder, "is a file; give a folder for the sweep")
+    if args.workers is not None and args.workers < 0:
+        raise InputError("--workers", f"must be 0 or more, not {args.workers}")
+    folder.mkdir(parents=True, exist_ok=True)
+    output_path(folder / "runs")
+    say = (lambda text: None) if args.quiet else print
+    runs = run_sweep(tasks, folder, args.workers, args.scheduler, args.resume, say)
+    curve, points = write_curve(runs, folder / "results", args.replicates)
+    truths = [folder / "truth" / run.name for run in runs]
+    if all(truth.is_file() for truth in truths):
+        write_curve(truths, folder / "results" / "from_truth", args.replicates)
+    say(f"φ-curve of {len(curve)} movies in {folder / 'results'}")
+    for row in points.itertuples():
+        say(f"  {row.point}: {row.phi:.3f} [{row.low:.3f}, {row.high:.3f}] (paper {row.paper})")
+    return 0
+
+
+SWEEP = Command(
+    "sweep",
+    "a whole φ sweep (synthetic or recorded) through every stage on Dask, then its φ-curve and phase points",
+    _add_sweep_arguments,
+    _run_sweep,
+    takes_config=False,
+)

@@ -91,19 +91,16 @@ def _line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     return float(y.mean() - slope * centre), slope
 
 
-def psi6_breaks(phi: np.ndarray, psi6: np.ndarray) -> tuple[float, float]:
-    """φ_l and φ_s from the slope breaks of ψ6(φ): ln ψ6 linear in φ below φ_l (fit I) and between φ_l and φ_s
-    (fit II), ψ6 linear above φ_s (fit III). Both breakpoints are fitted: every split of the sorted points into
-    three runs of at least two is fitted, the one with the least squared residual of ln ψ6 kept, and each break is
-    where its two fits meet between the runs (or the runs' midpoint where they do not). NaN for fewer than six
-    points."""
+def _psi6_split(phi: np.ndarray, psi6: np.ndarray):
+    """The best split of the sorted points into fits I, II (ln ψ6 linear in φ) and III (ψ6 linear): the points,
+    the split indices and the three lines, or None for fewer than six points (:func:`psi6_breaks`)."""
     order = np.argsort(phi, kind="stable")
     x, y = phi[order], psi6[order]
     keep = np.isfinite(x) & np.isfinite(y) & (y > 0)
     x, y = x[keep], y[keep]
     count = len(x)
     if count < 6:
-        return math.nan, math.nan
+        return None
     logs = np.log(y)
     best = (math.inf, 0, 0)
     for i in range(2, count - 3):
@@ -120,11 +117,41 @@ def psi6_breaks(phi: np.ndarray, psi6: np.ndarray) -> tuple[float, float]:
                 best = (residual, i, j)
     _, i, j = best
     if i == 0:
+        return None
+    return x, i, j, (_line(x[:i], logs[:i]), _line(x[i:j], logs[i:j]), _line(x[j:], y[j:]))
+
+
+def psi6_breaks(phi: np.ndarray, psi6: np.ndarray) -> tuple[float, float]:
+    """φ_l and φ_s from the slope breaks of ψ6(φ): ln ψ6 linear in φ below φ_l (fit I) and between φ_l and φ_s
+    (fit II), ψ6 linear above φ_s (fit III). Both breakpoints are fitted: every split of the sorted points into
+    three runs of at least two is fitted, the one with the least squared residual of ln ψ6 kept, and each break is
+    where its two fits meet between the runs (or the runs' midpoint where they do not). NaN for fewer than six
+    points."""
+    split = _psi6_split(phi, psi6)
+    if split is None:
         return math.nan, math.nan
-    first, second, third = _line(x[:i], logs[:i]), _line(x[i:j], logs[i:j]), _line(x[j:], y[j:])
+    x, i, j, (first, second, third) = split
     liquidus = _meeting(lambda p: first[0] + first[1] * p - second[0] - second[1] * p, x[i - 1], x[i])
     solidus = _meeting(lambda p: math.exp(second[0] + second[1] * p) - third[0] - third[1] * p, x[j - 1], x[j])
     return liquidus, solidus
+
+
+def psi6_fits(phi: np.ndarray, psi6: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The fits I–III of :func:`psi6_breaks` as curves (φ, ψ6) over their runs, by name; empty for fewer than six
+    points."""
+    split = _psi6_split(phi, psi6)
+    if split is None:
+        return {}
+    x, i, j, (first, second, third) = split
+    fits = {}
+    for label, (low, high), (a, b), exponential in (
+        ("fit I: exp", (0, i), first, True),
+        ("fit II: exp", (i - 1, j), second, True),
+        ("fit III: linear", (j - 1, len(x)), third, False),
+    ):
+        grid = np.linspace(x[low], x[high - 1], 50)
+        fits[label] = (grid, np.exp(a + b * grid) if exponential else a + b * grid)
+    return fits
 
 
 def _meeting(difference: Callable[[float], float], low: float, high: float) -> float:
@@ -289,7 +316,8 @@ def write_curve(
     runs: Sequence[str | os.PathLike[str]], folder: Path, replicates: int = BOOTSTRAP_REPLICATES, seed: int = 0
 ) -> tuple[pd.DataFrame, pd.DataFrame]:
     """The φ-curve and phase points of measured run files, written to ``folder`` as ``curve.csv``,
-    ``phase_points.csv`` and both in ``curve.h5`` (each file atomically); returns both tables.
+    ``phase_points.csv`` and both in ``curve.h5`` (each file atomically), and the paper's figures in
+    ``folder/figures`` (:mod:`pipeline.figures`); returns both tables.
 
     Raises
     ------
@@ -309,4 +337,8 @@ def write_curve(
     write_table_file(points, folder / "phase_points.csv")
     tables = {"curve": curve.drop(columns="movie"), "phase_points": points.drop(columns=["point", "kind"])}
     write_tables(folder / "curve.h5", tables, {"movies": list(curve.movie), "points": list(points.point)})
+    from pipeline.figures import draw_figures  # matplotlib is imported only where figures are drawn
+
+    by_name = {str(path): open_run(path) for path in runs}
+    draw_figures(curve, points, [by_name[name] for name in curve.movie], folder / "figures")
     return curve, points

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.command import Command, output_path
+from pipeline.command import Command
 from pipeline.config import read_toml
 from pipeline.errors import InputError
 from synthetic.scene import DENSEST_PACKING, scene_path
@@ -236,7 +236,8 @@ def _run_sweep(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 0:
         raise InputError("--workers", f"must be 0 or more, not {args.workers}")
     folder.mkdir(parents=True, exist_ok=True)
-    output_path(folder / "runs")
+    if not os.access(folder, os.W_OK):
+        raise InputError(folder, "cannot be written")
     say = (lambda text: None) if args.quiet else print
     runs = run_sweep(tasks, folder, args.workers, args.scheduler, args.resume, say)
     curve, points = write_curve(runs, folder / "results", args.replicates)

@@ -1,0 +1,114 @@
+"""Whole sweeps: the video path's φ-curve against the truth's, a LocalCluster against one process, resume, and bad
+sweep files refused before any work."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from pipeline.cli import main
+from pipeline.store import open_run
+
+TINY = """scene = "small"
+phi = [0.60, 0.80]
+frames = 24
+seed = 2
+set = ["run.equilibration_min_s=0.05", "run.steady_tolerance=0.1"]
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny_sweep(tmp_path_factory) -> tuple[Path, Path]:
+    """A two-movie synthetic sweep run in this process, and its folder."""
+    folder = tmp_path_factory.mktemp("sweep")
+    sweep = folder / "tiny.toml"
+    sweep.write_text(TINY)
+    assert (
+        main(["sweep", str(sweep), "-o", str(folder / "out"), "--workers", "0", "--replicates", "10", "--quiet"]) == 0
+    )
+    return sweep, folder / "out"
+
+
+def test_the_video_path_curve_matches_the_truth_and_the_layer_orders(tiny_sweep):
+    _, out = tiny_sweep
+    video, truth = pd.read_csv(out / "results" / "curve.csv"), pd.read_csv(out / "results" / "from_truth" / "curve.csv")
+    assert video.phi.tolist() == [0.60, 0.80] == truth.phi.tolist()
+    assert np.all(np.abs(video.psi6 - truth.psi6) <= 0.01)
+    for name in ("frac_a", "frac_b", "frac_c"):
+        assert np.all(np.abs(video[name] - truth[name]) <= 0.01), name
+    assert video.psi6.iloc[0] < 0.3 and video.psi6.iloc[1] > 0.7
+    assert (out / "results" / "phase_points.csv").is_file() and (out / "results" / "curve.h5").is_file()
+    figures = {"lindemann", "gofr", "contact", "psi6", "zeta_map", "zeta_sections", "classes"}
+    drawn = {path.name for path in (out / "results" / "figures").iterdir()}
+    assert drawn == {f"{name}.{kind}" for name in figures for kind in ("png", "pdf")}
+
+
+@pytest.mark.slow
+def test_a_local_cluster_gives_the_tables_one_process_gives(tiny_sweep, tmp_path):
+    sweep, out = tiny_sweep
+    assert main(["sweep", str(sweep), "-o", str(tmp_path), "--workers", "2", "--replicates", "10", "--quiet"]) == 0
+    for run in sorted((out / "runs").iterdir()):
+        one, other = open_run(run), open_run(tmp_path / "runs" / run.name)
+        assert one.tables() == other.tables()
+        for name in one.tables():
+            assert one.table(name).equals(other.table(name)), (run.name, name)
+    assert (
+        pd.read_csv(out / "results" / "curve.csv")
+        .drop(columns="movie")
+        .equals(pd.read_csv(tmp_path / "results" / "curve.csv").drop(columns="movie"))
+    )
+
+
+def test_resume_redoes_only_the_movies_not_complete(tiny_sweep, tmp_path):
+    sweep, out = tiny_sweep
+    import shutil
+
+    shutil.copytree(out / "runs", tmp_path / "runs")
+    (tmp_path / "runs" / "phi_0.8000.h5").unlink()
+    kept = (tmp_path / "runs" / "phi_0.6000.h5").stat().st_mtime_ns
+    command = [
+        sys.executable,
+        "-c",
+        "from pipeline.cli import entry; entry()",
+        "sweep",
+        str(sweep),
+        "-o",
+        str(tmp_path),
+    ]
+    result = subprocess.run(
+        [*command, "--workers", "0", "--resume", "--replicates", "10"], capture_output=True, text=True
+    )
+    assert result.returncode == 0, result.stderr
+    assert "1 of 2 movies are complete; running 1" in result.stdout
+    assert (tmp_path / "runs" / "phi_0.6000.h5").stat().st_mtime_ns == kept
+    assert (
+        open_run(tmp_path / "runs" / "phi_0.8000.h5")
+        .table("detections")
+        .equals(open_run(out / "runs" / "phi_0.8000.h5").table("detections"))
+    )
+
+
+@pytest.mark.parametrize(
+    ("text", "problem"),
+    [
+        ('scene = "small"\nphi = [0.6, 0.7, 0.6]\nframes = 5\n', "φ = 0.6 is given more than once"),
+        ('scene = "small"\nphi = [0.6, 0.95]\nframes = 5\n', "φ = 0.95 is not a filling fraction in (0, π/(2√3)"),
+        ('scene = "small"\nphi = [0.0]\nframes = 5\n', "φ = 0.0 is not a filling fraction"),
+        ('scene = "small"\nphi = [0.6]\nframes = 5\ncolour = 1\n', "unknown key 'colour'"),
+        ('[[movie]]\npath = "nowhere.avi"\nphi = 0.7\n', "movie nowhere.avi does not exist"),
+        ('scene = "no-such-scene"\nphi = [0.6]\n', "scene 'no-such-scene' is neither a file nor a scene shipped"),
+    ],
+)
+def test_a_bad_sweep_file_exits_2_with_one_line_before_any_work(tmp_path, text, problem):
+    sweep = tmp_path / "bad.toml"
+    sweep.write_text(text)
+    command = [sys.executable, "-c", "from pipeline.cli import entry; entry()", "sweep", str(sweep), "-o"]
+    result = subprocess.run([*command, str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
+    assert problem in result.stderr and str(sweep) in result.stderr
+    assert not (tmp_path / "out").exists()

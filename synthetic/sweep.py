@@ -199,6 +199,9 @@ def run_sweep(
             say(f"movie {done}/{len(pending)} done: {future.key}")
     if cluster is not None:
         cluster.close()
+    # A task whose worker was killed leaves its unfinished file beside the name it was to take; every task is done.
+    for leftover in [*folder.glob("runs/.*.tmp"), *folder.glob("truth/.*.tmp")]:
+        leftover.unlink(missing_ok=True)
     return [folder / "runs" / f"{task.key}.h5" for task in tasks]
 
 

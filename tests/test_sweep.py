@@ -3,6 +3,7 @@ sweep files refused before any work."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -112,3 +113,39 @@ def test_a_bad_sweep_file_exits_2_with_one_line_before_any_work(tmp_path, text, 
     assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
     assert problem in result.stderr and str(sweep) in result.stderr
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+def test_a_worker_killed_mid_sweep_leaves_it_complete_with_nothing_duplicated(tiny_sweep, tmp_path):
+    import signal
+    import time
+
+    import psutil
+
+    sweep, out = tiny_sweep
+    command = [
+        sys.executable,
+        "-c",
+        "from pipeline.cli import entry; entry()",
+        "sweep",
+        str(sweep),
+        "-o",
+        str(tmp_path),
+    ]
+    process = subprocess.Popen([*command, "--workers", "2", "--replicates", "10"], stdout=subprocess.PIPE, text=True)
+    killed = None
+    deadline = time.monotonic() + 120
+    while killed is None and time.monotonic() < deadline and process.poll() is None:
+        time.sleep(1)
+        workers = [child for child in psutil.Process(process.pid).children() if "spawn" in " ".join(child.cmdline())]
+        busy = [worker for worker in workers if worker.cpu_percent(interval=0.5) > 50]
+        if busy and time.monotonic() > deadline - 100:  # a movie is being worked on
+            killed = busy[0].pid
+            os.kill(killed, signal.SIGKILL)
+    assert killed is not None
+    assert process.wait(timeout=600) == 0
+    runs = sorted((tmp_path / "runs").iterdir())
+    assert [run.name for run in runs] == ["phi_0.6000.h5", "phi_0.8000.h5"]
+    for run in runs:
+        assert open_run(run).table("detections").equals(open_run(out / "runs" / run.name).table("detections"))
+        assert open_run(run).table("movie_metrics").equals(open_run(out / "runs" / run.name).table("movie_metrics"))

@@ -17,6 +17,7 @@ interrupted leaves the previous file exactly as it was.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import tempfile
@@ -48,6 +49,32 @@ def publish(temporary: str | os.PathLike[str], target: str | os.PathLike[str]) -
     os.umask(mask)
     os.chmod(temporary, 0o666 & ~mask)
     os.replace(temporary, target)
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | os.PathLike[str]) -> Iterator[Path]:
+    """A name beside ``path`` to write the new file under; when the block ends without an error it is moved onto
+    ``path`` in one step (:func:`publish`), otherwise it is removed, so ``path`` is either as it was or complete.
+
+    Raises
+    ------
+    InputError
+        If the folder cannot be written.
+    """
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    try:
+        descriptor, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    except OSError as error:
+        raise InputError(path, f"cannot write here ({error.strerror})") from None
+    os.close(descriptor)
+    temporary = Path(name)
+    temporary.unlink()  # the name is reserved; the writer creates the file
+    try:
+        yield temporary
+        publish(temporary, path)
+    finally:
+        temporary.unlink(missing_ok=True)
 
 
 def file_fingerprint(path: str | os.PathLike[str]) -> dict[str, Any]:
@@ -252,40 +279,29 @@ def write_stage(
     previous = open_run(path) if path.exists() else None
     if stage == STAGES[0]:
         previous = None  # the first stage starts a new run: nothing of an older one still follows from it
-    folder = path.parent if str(path.parent) else Path(".")
-    try:
-        descriptor, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    except OSError as error:
-        raise InputError(path, f"cannot write here ({error.strerror})") from None
-    os.close(descriptor)
-    try:
-        with h5py.File(temporary, "w") as out:
-            if previous is not None:
-                with h5py.File(path, "r") as source:
-                    for key, value in source.attrs.items():
-                        if not any(key == CONFIG_ATTR_PREFIX + name for name in later):
-                            out.attrs[key] = value
-                    for name in source:
-                        if name not in later:
-                            source.copy(source[name], out, name=name)
-            out.attrs["schema_version"] = SCHEMA_VERSION
-            out.attrs["package_version"] = __version__
-            for key, value in (attrs or {}).items():
-                out.attrs[key] = value
-            if config_toml is not None:
-                out.attrs[CONFIG_ATTR_PREFIX + stage] = config_toml
-            if set(tables) == {stage}:
-                _write_table(out.create_group(stage), tables[stage])
-            else:
-                group = out.create_group(stage)
-                for name, frame in tables.items():
-                    _write_table(group.create_group(name), frame)
-            for key, value in (late_attrs() if late_attrs else {}).items():
-                out.attrs[key] = value
-        publish(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+    with atomic_file(path) as temporary, h5py.File(temporary, "w") as out:
+        if previous is not None:
+            with h5py.File(path, "r") as source:
+                for key, value in source.attrs.items():
+                    if not any(key == CONFIG_ATTR_PREFIX + name for name in later):
+                        out.attrs[key] = value
+                for name in source:
+                    if name not in later:
+                        source.copy(source[name], out, name=name)
+        out.attrs["schema_version"] = SCHEMA_VERSION
+        out.attrs["package_version"] = __version__
+        for key, value in (attrs or {}).items():
+            out.attrs[key] = value
+        if config_toml is not None:
+            out.attrs[CONFIG_ATTR_PREFIX + stage] = config_toml
+        if set(tables) == {stage}:
+            _write_table(out.create_group(stage), tables[stage])
+        else:
+            group = out.create_group(stage)
+            for name, frame in tables.items():
+                _write_table(group.create_group(name), frame)
+        for key, value in (late_attrs() if late_attrs else {}).items():
+            out.attrs[key] = value
 
 
 def _write_table(group: h5py.Group, frame: pd.DataFrame | StreamedTable) -> None:
@@ -366,43 +382,20 @@ def write_tables(path: str | os.PathLike[str], tables: Mapping[str, pd.DataFrame
     InputError
         If the folder cannot be written.
     """
-    path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    try:
-        descriptor, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    except OSError as error:
-        raise InputError(path, f"cannot write here ({error.strerror})") from None
-    os.close(descriptor)
-    try:
-        with h5py.File(temporary, "w") as out:
-            out.attrs["schema_version"] = SCHEMA_VERSION
-            out.attrs["package_version"] = __version__
-            for key, value in attrs.items():
-                out.attrs[key] = value
-            for name, frame in tables.items():
-                _write_table(out.create_group(name), frame)
-        publish(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+    with atomic_file(path) as temporary, h5py.File(temporary, "w") as out:
+        out.attrs["schema_version"] = SCHEMA_VERSION
+        out.attrs["package_version"] = __version__
+        for key, value in attrs.items():
+            out.attrs[key] = value
+        for name, frame in tables.items():
+            _write_table(out.create_group(name), frame)
 
 
 def write_table_file(table: pd.DataFrame, path: str | os.PathLike[str]) -> None:
     """A table written to CSV or, for a ``.parquet`` path, Parquet, atomically (an interrupted write leaves the
     previous file as it was)."""
-    path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    try:
-        descriptor, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    except OSError as error:
-        raise InputError(path, f"cannot write here ({error.strerror})") from None
-    os.close(descriptor)
-    try:
-        if path.suffix.lower() == ".parquet":
+    with atomic_file(path) as temporary:
+        if Path(path).suffix.lower() == ".parquet":
             table.to_parquet(temporary, index=False)
         else:
             table.to_csv(temporary, index=False)
-        publish(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -143,17 +142,13 @@ def run_task(task: MovieTask, folder: str, detect_workers: int) -> str:
 
 
 def _atomically(target: Path, write) -> None:
-    """``write(temporary)`` into a file beside ``target``, moved onto it only once it is complete."""
+    """``write(temporary)`` into a file beside ``target``, moved onto it only once it is complete
+    (:func:`pipeline.store.atomic_file`)."""
+    from pipeline.store import atomic_file
+
     target.parent.mkdir(parents=True, exist_ok=True)
-    descriptor, name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(descriptor)
-    temporary = Path(name)
-    temporary.unlink()
-    try:
+    with atomic_file(target) as temporary:
         write(temporary)
-        os.replace(temporary, target)
-    finally:
-        temporary.unlink(missing_ok=True)
 
 
 def complete(path: Path) -> bool:

@@ -20,6 +20,7 @@ from pipeline.parallel import default_workers
 from pipeline.store import CONFIG_ATTR_PREFIX, StreamedTable, file_fingerprint, open_run, write_stage, write_table_file
 
 TABLE_SUFFIXES = (".csv", ".parquet")
+METHODS = ("fast", "accurate", "profile", "centroid", "radial-symmetry")
 METHOD_HELP = (
     "fast: the ideal particle fitted on each sphere's edge (hundreds of frames/s); accurate: the whole frame's model "
     "jointly; profile: each sphere fitted inside its outline with the radial profile measured on the first frame "
@@ -71,6 +72,11 @@ def _add_detect_arguments(parser: argparse.ArgumentParser) -> None:
         "movie", metavar="MOVIE", help="movie file (.avi .mp4 .mov .cine .tif .h5) or a folder of images"
     )
     parser.add_argument("-o", "--output", required=True, metavar="RUN.h5", help="run file to write (or add to)")
+    _add_detection_options(parser)
+
+
+def _add_detection_options(parser: argparse.ArgumentParser) -> None:
+    """The options of detection, shared by ``detect`` and ``run``."""
     parser.add_argument(
         "--diameter-px", type=float, help="sphere diameter in pixels (default: the movie's, or estimated from it)"
     )
@@ -80,9 +86,7 @@ def _add_detect_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="X0:X1,Y0:Y1",
         help="detect only in columns X0:X1 and rows Y0:Y1 (px); positions stay in the whole frame's pixels",
     )
-    parser.add_argument(
-        "--method", choices=("fast", "accurate", "profile", "centroid", "radial-symmetry"), help=METHOD_HELP
-    )
+    parser.add_argument("--method", choices=METHODS, help=METHOD_HELP)
     parser.add_argument(
         "--workers",
         type=int,
@@ -317,13 +321,7 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("-o", "--output", required=True, metavar="RUN.h5", help="run file to write")
     parser.add_argument("--phi", type=float, help="filling fraction of the movie, kept beside its measures")
-    parser.add_argument("--diameter-px", type=float, help="sphere diameter in px (default: the movie's, or estimated)")
-    parser.add_argument("--frames", metavar="A:B", help="frame range, e.g. 0:100 (default: all)")
-    parser.add_argument("--region", metavar="X0:X1,Y0:Y1", help="detect only in this region (px)")
-    parser.add_argument(
-        "--method", choices=("fast", "accurate", "profile", "centroid", "radial-symmetry"), help=METHOD_HELP
-    )
-    parser.add_argument("--workers", type=int, metavar="N", help="threads detecting frames (default: one per core)")
+    _add_detection_options(parser)
     parser.add_argument("--search-range", type=float, metavar="PX", help="linking: largest displacement per frame")
     parser.add_argument("--memory", type=int, metavar="K", help="linking: frames a sphere may be missed and re-joined")
 

@@ -7,8 +7,9 @@ those stages' defaults, and a synthetic one ``set``, a list of ``key=value`` cha
 
 Each movie is one Dask task with a stable key (its φ), run on a LocalCluster of processes by default or on an
 existing cluster by address. A task writes its run file beside its final name and moves it into place when it is
-complete, so a run file under ``DIR/runs/`` is either complete or absent: ``--resume`` skips the complete ones, and a
-task whose worker dies mid-movie is rerun elsewhere without duplicate or missing rows. A synthetic movie's truth is
+complete, so a run file under ``DIR/runs/`` is either complete or absent: ``--resume`` skips the complete ones made by
+the same task (the run file records the task's fingerprint), and a task whose worker dies mid-movie is rerun
+elsewhere without duplicate or missing rows. A synthetic movie's truth is
 measured too (``DIR/truth/``), so that the φ-curve from the video path stands beside the one from the truth. The
 curve and its phase points go to ``DIR/results/``.
 """
@@ -16,6 +17,8 @@ curve and its phase points go to ``DIR/results/``.
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -44,6 +47,13 @@ class MovieTask:
     def key(self) -> str:
         """The task's stable key and its run file's name."""
         return f"phi_{self.phi:.4f}"
+
+    @property
+    def fingerprint(self) -> str:
+        """A digest of everything the task's result depends on; its run file records it, and ``--resume`` keeps
+        only a run file whose task had the same."""
+        text = json.dumps([self.phi, self.scene, list(self.changes), self.path, self.config], sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()
 
 
 def read_sweep(path: str | os.PathLike[str]) -> list[MovieTask]:
@@ -114,8 +124,13 @@ def run_task(task: MovieTask, folder: str, detect_workers: int) -> str:
     runs, truths = Path(folder, "runs"), Path(folder, "truth")
     target = runs / f"{task.key}.h5"
     if task.path is not None:
-        result = run_movie(task.path, task.config, phi=task.phi, workers=detect_workers)
-        _atomically(target, lambda temporary: result.save(temporary))
+        recorded = run_movie(task.path, task.config, phi=task.phi, workers=detect_workers)
+
+        def measured(temporary: Path) -> None:
+            recorded.save(temporary)
+            _sign(temporary, task)
+
+        _atomically(target, measured)
         return str(target)
     from synthetic.render import render_movie
     from synthetic.scene import load_scene
@@ -133,6 +148,7 @@ def run_task(task: MovieTask, folder: str, detect_workers: int) -> str:
     def with_truth(temporary: Path) -> None:
         write_stage(temporary, "truth", {"truth": truth}, attrs=attrs, config_toml=scene.to_toml())
         result.save(temporary)
+        _sign(temporary, task)
 
     _atomically(target, with_truth)
     config = build(MetricsConfig, run_settings(task.config)["metrics"], source="metrics.toml")
@@ -151,14 +167,23 @@ def _atomically(target: Path, write) -> None:
         write(temporary)
 
 
-def complete(path: Path) -> bool:
-    """Whether a run file exists and holds its movie's measures (what a finished task leaves)."""
+def _sign(path: Path, task: MovieTask) -> None:
+    """Record the task's fingerprint in its (not yet published) run file."""
+    import h5py
+
+    with h5py.File(path, "a") as handle:
+        handle.attrs["sweep_task"] = task.fingerprint
+
+
+def complete(path: Path, task: MovieTask) -> bool:
+    """Whether ``task``'s run file exists, holds its movie's measures, and was made by the same task."""
     from pipeline.store import open_run
 
     try:
-        return path.is_file() and open_run(path).has_table("movie_metrics")
+        run = open_run(path) if path.is_file() else None
     except InputError:
         return False
+    return run is not None and run.has_table("movie_metrics") and run.attrs.get("sweep_task") == task.fingerprint
 
 
 def run_sweep(
@@ -167,7 +192,7 @@ def run_sweep(
     """Every task not already complete (with ``resume``) on Dask — in this process (``workers`` 0), a LocalCluster
     of ``workers`` processes (default one per core, at most one per movie), or the cluster at ``scheduler`` — and
     the run files of all of them, in φ order."""
-    pending = [task for task in tasks if not (resume and complete(folder / "runs" / f"{task.key}.h5"))]
+    pending = [task for task in tasks if not (resume and complete(folder / "runs" / f"{task.key}.h5", task))]
     if resume and len(pending) < len(tasks):
         say(f"resume: {len(tasks) - len(pending)} of {len(tasks)} movies are complete; running {len(pending)}")
     cores = os.cpu_count() or 1

@@ -27,7 +27,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import min_weight_full_bipartite_matching
 from scipy.spatial import cKDTree
 
-from pipeline.config import bounded, build, stage_settings, to_mapping
+from pipeline.config import bounded, build, merge, stage_settings, to_mapping
 from pipeline.errors import InputError
 
 ROWS_PER_CHUNK = 1 << 16
@@ -442,7 +442,8 @@ def link_detections(
         A table with columns ``frame, x, y`` (px), or what :func:`pipeline.detect.detect_movie` returns (its D and
         fps are then used).
     config
-        Linking parameters (:class:`LinkConfig` or a mapping of its keys); default ``configs/link.toml``.
+        Linking parameters: a :class:`LinkConfig`, or a mapping of some of its keys over the defaults of
+        ``configs/link.toml``.
     diameter_px, fps
         D in px and the frame rate, from which the search range follows unless it is given.
     **settings
@@ -456,7 +457,7 @@ def link_detections(
     """
     table = getattr(detections, "table", detections)
     known = getattr(detections, "attrs", {})
-    data = to_mapping(config) if isinstance(config, LinkConfig) else dict(config or stage_settings("link"))
+    data = to_mapping(config) if isinstance(config, LinkConfig) else merge(stage_settings("link"), config or {})
     data.update(settings)
     diameter_px, fps = diameter_px or known.get("diameter_px"), fps or known.get("fps")
     linking = plan_linking(data, diameter_px, fps, "the detections")

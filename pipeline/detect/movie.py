@@ -18,7 +18,7 @@ from typing import Any, ClassVar
 import numpy as np
 import pandas as pd
 
-from pipeline.config import build, stage_settings, to_mapping
+from pipeline.config import build, merge, stage_settings, to_mapping
 from pipeline.detect.background import FlatFielded, estimate_illumination, estimate_plate
 from pipeline.detect.config import DetectConfig
 from pipeline.detect.diameter import estimated_diameter
@@ -168,7 +168,8 @@ def detect_movie(
         A movie file or folder of images (:func:`pipeline.readers.open_movie`), a reader, or the frames themselves
         (a 3-D array, frames × height × width, or a sequence of 2-D arrays).
     config
-        Detection parameters (:class:`DetectConfig` or a mapping of its keys); default ``configs/detect.toml``.
+        Detection parameters: a :class:`DetectConfig`, or a mapping of some of its keys over the defaults of
+        ``configs/detect.toml``.
     method
         A method by name, kept whatever the spheres look like; without one the configuration's is used, and the
         fast default becomes the profile method where the spheres are not bright disks.
@@ -233,7 +234,7 @@ def plan_detection(
         For a movie that cannot be read, a configuration that is not valid, a D that cannot be estimated, or a
         method that cannot work on the movie.
     """
-    data = to_mapping(config) if isinstance(config, DetectConfig) else dict(config or stage_settings("detect"))
+    data = to_mapping(config) if isinstance(config, DetectConfig) else merge(stage_settings("detect"), config or {})
     data.update(settings)
     if method is not None:
         data["method"] = method

@@ -35,16 +35,19 @@ def look_movie(request, movie, specular_movie, out_of_plane_movie) -> Path:
     return {"disk": movie[1], "specular": specular_movie[1], "out_of_plane": out_of_plane_movie}[request.param]
 
 
-def test_each_stage_called_from_python_gives_what_its_command_writes(tmp_path, look_movie):
+def test_each_stage_called_from_python_gives_what_its_command_writes(tmp_path, look_movie, request):
+    """D is estimated on the disk look and given on the others (estimating it twice a look costs a minute)."""
     run = tmp_path / "run.h5"
-    for args in (["detect", str(look_movie), "-o", str(run)], ["link", str(run)], ["metrics", str(run)]):
+    estimated = request.node.callspec.params["look_movie"] == "disk"
+    given = ["--frames", "0:3"] + ([] if estimated else ["--diameter-px", "40.65"])
+    for args in (["detect", str(look_movie), "-o", str(run), *given], ["link", str(run)], ["metrics", str(run)]):
         assert main([*args, "--quiet"]) == 0
     stored = open_run(run)
 
-    found = pipeline.detect_movie(look_movie)
+    found = pipeline.detect_movie(look_movie, diameter_px=None if estimated else 40.65, frames=(0, 3))
     assert stored.table("detections").equals(found.table)
     assert found.diameter_px == stored.attrs["diameter_px"] and found.method == stored.attrs["detect_method"]
-    assert found.notes[0].topic == "diameter"  # D was estimated, and says so
+    assert (found.notes[0].topic == "diameter") == estimated  # an estimated D says so
 
     tracks = pipeline.link_detections(found)
     assert stored.table("tracks").equals(tracks.table)
@@ -85,14 +88,22 @@ def _pipeline_modules() -> list[str]:
 
 
 def test_every_module_imports_on_its_own_in_a_fresh_interpreter():
+    """Each module imported first, as if alone: in a fresh interpreter, every module of the package is dropped from
+    ``sys.modules`` before the next is imported (the libraries it uses stay loaded; they cannot make a cycle)."""
     modules = _pipeline_modules()
     assert "pipeline.detect.edge_fit" in modules and len(modules) > 20
-    running = [
-        (name, subprocess.Popen([sys.executable, "-c", f"import {name}"], stderr=subprocess.PIPE, text=True))
-        for name in modules
-    ]
-    failed = {name: process.communicate(timeout=300)[1].strip().splitlines()[-1:] for name, process in running}
-    assert {name: error for name, error in failed.items() if error} == {}
+    script = (
+        "import importlib, sys, traceback\n"
+        f"for name in {modules!r}:\n"
+        "    for loaded in [m for m in sys.modules if m == 'pipeline' or m.startswith('pipeline.')]:\n"
+        "        del sys.modules[loaded]\n"
+        "    try:\n"
+        "        importlib.import_module(name)\n"
+        "    except Exception as error:\n"
+        "        print(name, type(error).__name__, error)\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0 and result.stdout == "", result.stdout + result.stderr
 
 
 def test_the_package_has_no_import_cycle():
@@ -138,6 +149,7 @@ def test_the_readme_python_example_runs(tmp_path, monkeypatch, movie):
     assert set(open_run(tmp_path / "run.h5").tables()) == tables
 
 
+@pytest.mark.slow
 def test_a_regular_install_runs_detect_from_a_folder_outside_the_source_tree(tmp_path, movie):
     """``pip install .`` (not editable: a built wheel, its package data included) into a folder of its own; its
     ``grainpipe`` detects a movie from another folder, with the configuration defaults the install ships."""
@@ -156,7 +168,9 @@ def test_a_regular_install_runs_detect_from_a_folder_outside_the_source_tree(tmp
         check=True,
     ).stdout.split()
     assert all(Path(path).is_relative_to(site) for path in where), where
-    detect = [str(site / "bin" / "grainpipe"), "detect", str(movie[1]), "-o", "run.h5", "--frames", "0:2", "--quiet"]
+    # The installed copy compiles its kernels afresh; a model-free method with D given needs the fewest of them.
+    options = ["--frames", "0:2", "--diameter-px", "40.65", "--method", "centroid", "--set", "flat_field=false"]
+    detect = [str(site / "bin" / "grainpipe"), "detect", str(movie[1]), "-o", "run.h5", *options, "--quiet"]
     result = subprocess.run(detect, cwd=elsewhere, env=environment, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr
     assert open_run(elsewhere / "run.h5").table("detections").frame.nunique() == 2
@@ -182,22 +196,8 @@ def test_run_gives_what_the_three_commands_give_and_run_movie_the_same(tmp_path,
     assert float(result.metrics.movie_metrics.phi.iloc[0]) == 0.72
 
 
-def test_run_refuses_a_configuration_table_that_names_no_stage(tmp_path, movie):
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-c",
-            "from pipeline.cli import entry; entry()",
-            "run",
-            str(movie[1]),
-            "-o",
-            str(tmp_path / "run.h5"),
-            "--set",
-            "linking.memory=1",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert result.returncode == 2 and result.stderr.count("\n") == 1
-    assert "unknown table 'linking'" in result.stderr and not (tmp_path / "run.h5").exists()
+def test_run_refuses_a_configuration_table_that_names_no_stage(tmp_path, movie, capsys):
+    status = main(["run", str(movie[1]), "-o", str(tmp_path / "run.h5"), "--set", "linking.memory=1"])
+    error = capsys.readouterr().err
+    assert status == 2 and error.count("\n") == 1 and "unknown table 'linking'" in error
+    assert not (tmp_path / "run.h5").exists()

@@ -70,8 +70,8 @@ def test_resume_redoes_only_the_movies_not_complete(tiny_sweep, tmp_path):
     import shutil
 
     shutil.copytree(out / "runs", tmp_path / "runs")
-    (tmp_path / "runs" / "phi_0.8000.h5").unlink()
-    kept = (tmp_path / "runs" / "phi_0.6000.h5").stat().st_mtime_ns
+    (tmp_path / "runs" / "phi_0.6000.h5").unlink()  # the fluid movie: the quicker of the two to redo
+    kept = (tmp_path / "runs" / "phi_0.8000.h5").stat().st_mtime_ns
     command = [
         sys.executable,
         "-c",
@@ -105,13 +105,13 @@ def test_resume_redoes_only_the_movies_not_complete(tiny_sweep, tmp_path):
         ('scene = "no-such-scene"\nphi = [0.6]\n', "scene 'no-such-scene' is neither a file nor a scene shipped"),
     ],
 )
-def test_a_bad_sweep_file_exits_2_with_one_line_before_any_work(tmp_path, text, problem):
+def test_a_bad_sweep_file_exits_2_with_one_line_before_any_work(tmp_path, text, problem, capsys):
     sweep = tmp_path / "bad.toml"
     sweep.write_text(text)
-    command = [sys.executable, "-c", "from pipeline.cli import entry; entry()", "sweep", str(sweep), "-o"]
-    result = subprocess.run([*command, str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
-    assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
-    assert problem in result.stderr and str(sweep) in result.stderr
+    status = main(["sweep", str(sweep), "-o", str(tmp_path / "out")])
+    error = capsys.readouterr().err
+    assert status == 2 and error.count("\n") == 1, error
+    assert problem in error and str(sweep) in error
     assert not (tmp_path / "out").exists()
 
 

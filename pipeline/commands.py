@@ -136,6 +136,7 @@ def _detect_into(target: Path, args: argparse.Namespace, settings: dict, source:
         frames=frames,
         region=region,
         source=source,
+        look_check=not args.quiet,
     )
     with plan.movie:
         say_notes(plan.notes, args)

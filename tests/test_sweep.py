@@ -65,33 +65,18 @@ def test_a_local_cluster_gives_the_tables_one_process_gives(tiny_sweep, tmp_path
     )
 
 
-def test_resume_redoes_only_the_movies_not_complete(tiny_sweep, tmp_path):
-    sweep, out = tiny_sweep
+def test_resume_redoes_only_the_movies_not_complete(tiny_sweep, tmp_path, capsys):
     import shutil
 
+    sweep, out = tiny_sweep
     shutil.copytree(out / "runs", tmp_path / "runs")
     (tmp_path / "runs" / "phi_0.6000.h5").unlink()  # the fluid movie: the quicker of the two to redo
     kept = (tmp_path / "runs" / "phi_0.8000.h5").stat().st_mtime_ns
-    command = [
-        sys.executable,
-        "-c",
-        "from pipeline.cli import entry; entry()",
-        "sweep",
-        str(sweep),
-        "-o",
-        str(tmp_path),
-    ]
-    result = subprocess.run(
-        [*command, "--workers", "0", "--resume", "--replicates", "10"], capture_output=True, text=True
-    )
-    assert result.returncode == 0, result.stderr
-    assert "1 of 2 movies are complete; running 1" in result.stdout
-    assert (tmp_path / "runs" / "phi_0.6000.h5").stat().st_mtime_ns == kept
-    assert (
-        open_run(tmp_path / "runs" / "phi_0.8000.h5")
-        .table("detections")
-        .equals(open_run(out / "runs" / "phi_0.8000.h5").table("detections"))
-    )
+    status = main(["sweep", str(sweep), "-o", str(tmp_path), "--workers", "0", "--resume", "--replicates", "10"])
+    assert status == 0 and "1 of 2 movies are complete; running 1" in capsys.readouterr().out
+    assert (tmp_path / "runs" / "phi_0.8000.h5").stat().st_mtime_ns == kept
+    redone, first = open_run(tmp_path / "runs" / "phi_0.6000.h5"), open_run(out / "runs" / "phi_0.6000.h5")
+    assert redone.table("detections").equals(first.table("detections"))
 
 
 @pytest.mark.parametrize(

@@ -223,10 +223,13 @@ def plan_detection(
     frames: tuple[int, int | None] | None = None,
     region: tuple[tuple[int, int], tuple[int, int]] | None = None,
     source: str = "detect.toml",
+    look_check: bool = True,
     **settings: Any,
 ) -> DetectionPlan:
     """Open the movie and decide what its frames are fitted with (module docstring); the arguments are those of
-    :func:`detect_movie`, ``source`` names the configuration in errors.
+    :func:`detect_movie`, ``source`` names the configuration in errors. ``look_check`` asks whether the spheres look
+    like the fits' bright disks (:func:`pipeline.detect.look.look_note`; a fit of the whole first frame, which
+    changes no decision: ``grainpipe detect --quiet`` leaves it out).
 
     Raises
     ------
@@ -242,14 +245,14 @@ def plan_detection(
     columns, rows = region or (None, None)
     reader = movie_of(movie, Selection(start=start, stop=stop, rows=rows, columns=columns))
     try:
-        return _decide(reader, data, method is not None, diameter_px, source)
+        return _decide(reader, data, method is not None, diameter_px, source, look_check)
     except BaseException:
         reader.close()
         raise
 
 
 def _decide(
-    reader: MovieReader, data: dict, method_given: bool, diameter_px: float | None, source: str
+    reader: MovieReader, data: dict, method_given: bool, diameter_px: float | None, source: str, look_check: bool
 ) -> DetectionPlan:
     """The decisions of :func:`plan_detection` on an open reader."""
     start = reader.selection.start
@@ -286,7 +289,7 @@ def _decide(
             )
         )
     locator, light = _flat_fielded(reader, config, first, notes)
-    if config.method in ("fast", "accurate"):
+    if look_check and config.method in ("fast", "accurate"):
         seen = look_note(first, locator, config)
         if seen is not None:
             notes.append(Note("look", f"the spheres of frame {start} {seen}"))

@@ -7,7 +7,7 @@ The configuration of a whole run is one mapping with a table per stage, ``{"dete
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -73,6 +73,7 @@ def run_movie(
     frames: tuple[int, int | None] | None = None,
     region: tuple[tuple[int, int], tuple[int, int]] | None = None,
     workers: int | None = None,
+    on_stage: Callable[[str], None] | None = None,
 ) -> MovieRun:
     """Detect, link and measure one movie, as ``grainpipe run`` does.
 
@@ -86,6 +87,8 @@ def run_movie(
         The movie's filling fraction, kept beside its measures.
     method, diameter_px, frames, region, workers
         As :func:`pipeline.detect.detect_movie` takes them.
+    on_stage
+        Called with each stage's name (``detect``, ``link``, ``metrics``) as it starts: a sweep's progress.
 
     Raises
     ------
@@ -93,12 +96,16 @@ def run_movie(
         For a movie that cannot be read, a bad configuration, or detections that cannot be linked or measured.
     """
     settings = run_settings(config)
+    say = on_stage or (lambda stage: None)
+    say("detect")
     found = detect_movie(
         movie, settings["detect"], method=method, diameter_px=diameter_px, frames=frames, region=region, workers=workers
     )
     if found.broken:
         raise InputError(str(found.attrs.get("input_path", "the movie")), found.broken)
+    say("link")
     tracks = link_detections(found, settings["link"])
+    say("metrics")
     metrics_config = build(MetricsConfig, settings["metrics"], source="metrics.toml")
     try:
         result = measure(tracks.table, found.diameter_px, tuple(found.attrs["frame_px"]), metrics_config, phi=phi)

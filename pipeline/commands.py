@@ -148,6 +148,7 @@ def _detect_into(target: Path, args: argparse.Namespace, settings: dict, source:
             attrs={**plan.attrs, **fingerprint},
             config_toml=to_toml(to_mapping(plan.config)),
             late_attrs=lambda: {"detected_frames": plan.detected_frames},
+            images={"first_frame": plan.first_frame},
         )
     if plan.broken:
         problem = (

@@ -3,7 +3,8 @@
 One figure per panel of Reis, Ingale & Shattuck, PRL 96, 258001 (2006): γ_m against φ with the solid's 0.15; g(r)
 for several φ; g(D) against φ with Henderson's contact value and the contact values of equilibrium hard disks
 (``configs/reference/hard_disks.csv``); ψ6 on a log axis with fits I–III and the phase points; the map of P(ζ, φ)
-with the class boundaries, and P(ζ) at several φ; the class fractions against φ.
+with the class boundaries, and P(ζ) at several φ; the class fractions against φ; and a strip of one frame per regime
+(fluid, coexistence, crystal, as the ψ6 breaks divide them) with the detected centres drawn on it.
 """
 
 from __future__ import annotations
@@ -114,7 +115,63 @@ def draw_figures(curve: pd.DataFrame, points: pd.DataFrame, runs: list[RunFile],
     _paper_lines(axes)
     axes.legend(fontsize=7)
     written += _save(figure, folder, "classes")
-    return written
+    return written + _strip(curve, points, runs, folder)
+
+
+def _regime_movies(curve: pd.DataFrame, points: pd.DataFrame) -> list[tuple[str, int]]:
+    """One movie (a row of ``curve``) per regime: the most dilute below φ_l (fluid), the one nearest the middle of
+    [φ_l, φ_s] (coexistence) and the densest above φ_s (crystal), φ_l and φ_s from the ψ6 breaks or, where a break is
+    not found, the paper's; a regime without a movie is left out."""
+    breaks = points[points.point.str.contains("ψ6")].set_index("kind").phi
+    liquidus, solidus = (
+        float(breaks.get(kind)) if math.isfinite(breaks.get(kind, math.nan)) else PAPER_POINTS[kind]
+        for kind in ("phi_l", "phi_s")
+    )
+    phi = curve.phi.to_numpy(float)
+    chosen = []
+    if (phi < liquidus).any():
+        chosen.append(("fluid", int(np.argmin(phi))))
+    between = np.flatnonzero((phi >= liquidus) & (phi <= solidus))
+    if len(between):
+        chosen.append(("coexistence", int(between[np.argmin(abs(phi[between] - (liquidus + solidus) / 2))])))
+    if (phi > solidus).any():
+        chosen.append(("crystal", int(np.argmax(phi))))
+    return chosen
+
+
+def _strip(curve: pd.DataFrame, points: pd.DataFrame, runs: list[RunFile], folder: Path) -> list[Path]:
+    """The first frame of one movie per regime with its detected centres (runs without a kept frame are left
+    out; no figure if none has one)."""
+    import matplotlib.pyplot as plt
+
+    panels = []
+    for regime, row in _regime_movies(curve, points):
+        image = runs[row].image("first_frame")
+        if image is not None:
+            panels.append((regime, row, image))
+    if not panels:
+        return []
+    figure, axes_row = plt.subplots(
+        1, len(panels), figsize=(3.3 * len(panels), 3.6), constrained_layout=True, squeeze=False
+    )
+    for axes, (regime, row, image) in zip(axes_row[0], panels, strict=True):
+        run = runs[row]
+        x0, _, y0, _ = run.attrs.get("region_px", [0, 0, 0, 0])
+        height, width = image.shape
+        extent = (x0 - 0.5, x0 + width - 0.5, y0 + height - 0.5, y0 - 0.5)
+        axes.imshow(image, cmap="gray", extent=extent)
+        first = int(run.attrs.get("first_frame_index", 0))
+        stream = run.frames("detections", ["x", "y"])
+        frame, centres = next(stream, (None, None))
+        stream.close()
+        if frame == first:
+            axes.plot(centres["x"], centres["y"], "+", color="C3", ms=4, mew=0.8)
+        axes.set_xlim(extent[:2])
+        axes.set_ylim(extent[2:])  # centres of spheres the frame's edge cuts may lie outside it
+        axes.set_title(f"{regime}: φ = {curve.phi.iloc[row]:.3f}, ψ6 = {curve.psi6.iloc[row]:.2f}", fontsize=8)
+        axes.set_xlabel("x (px)")
+        axes.set_ylabel("y (px)")
+    return _save(figure, folder, "regimes")
 
 
 def _zeta_figures(runs: list[RunFile], folder: Path) -> list[Path]:

@@ -5,7 +5,7 @@ Layout (h5py, no PyTables)::
     /                 attributes: schema_version, package_version, config_<stage> (TOML text), input_path,
                       input_size, input_sha256, fps, mm_per_px, diameter_px, phi, ...
     /truth            table (synthetic runs only)
-    /detections       table
+    /detections       table, and images/first_frame: the first frame detected (the region only), as read
     /tracks           table
     /metrics/<name>   tables frame_metrics, movie_metrics, gofr, zeta_hist
 
@@ -37,6 +37,7 @@ SCHEMA_VERSION = 1
 STAGES = ("truth", "detections", "tracks", "metrics")
 TABLE_ATTR = "grainpipe_table"
 CONFIG_ATTR_PREFIX = "config_"
+IMAGES_GROUP = "images"
 COMPRESSION = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
 
 
@@ -160,6 +161,15 @@ class RunFile:
                     yield previous, {column: block[column][part[0] : part[-1] + 1] for column in columns}
                 carry = {column: values[cut:] for column, values in block.items()}
 
+    def image(self, name: str) -> np.ndarray | None:
+        """An image a stage kept (``first_frame``: the first frame detected), or None if no stage kept one."""
+        with _open_for_reading(self.path) as handle:
+            for stage in STAGES:
+                dataset = handle.get(f"{stage}/{IMAGES_GROUP}/{name}")
+                if isinstance(dataset, h5py.Dataset):
+                    return dataset[()]
+        return None
+
     def table_rows(self, name: str) -> int:
         """Number of rows of a table, without reading it."""
         with _open_for_reading(self.path) as handle:
@@ -247,6 +257,7 @@ def write_stage(
     attrs: Mapping[str, Any] | None = None,
     config_toml: str | None = None,
     late_attrs: Callable[[], Mapping[str, Any]] | None = None,
+    images: Mapping[str, np.ndarray] | None = None,
 ) -> None:
     """Write one stage's tables into a run file, atomically.
 
@@ -266,6 +277,8 @@ def write_stage(
     late_attrs
         Called after the tables are written, for root attributes that a streamed table's production settles (how
         many frames it covered, say).
+    images
+        Image name to 2-D array, kept in the stage's group as ``images/<name>`` (:meth:`RunFile.image`).
 
     Raises
     ------
@@ -300,6 +313,8 @@ def write_stage(
             group = out.create_group(stage)
             for name, frame in tables.items():
                 _write_table(group.create_group(name), frame)
+        for name, image in (images or {}).items():
+            out[stage].require_group(IMAGES_GROUP).create_dataset(name, data=np.asarray(image), **COMPRESSION)
         for key, value in (late_attrs() if late_attrs else {}).items():
             out.attrs[key] = value
 
@@ -366,11 +381,12 @@ def save(path: str | os.PathLike[str], result: Any) -> None:
     """Write what a stage's Python call returned into a run file, as its command would (atomically; the stage's group
     and every later one are replaced): :class:`pipeline.detect.Detections`, :class:`pipeline.link.Tracks` or
     :class:`pipeline.metrics.MovieResult`, each of which names its ``stage`` and gives its ``tables()``, ``attrs``
-    and ``config``."""
+    and ``config`` (and, detections, ``images()``)."""
     from pipeline.config import to_mapping, to_toml
 
     config_toml = to_toml(to_mapping(result.config))
-    write_stage(path, result.stage, result.tables(), attrs=result.attrs, config_toml=config_toml)
+    images = result.images() if hasattr(result, "images") else None
+    write_stage(path, result.stage, result.tables(), attrs=result.attrs, config_toml=config_toml, images=images)
 
 
 def write_tables(path: str | os.PathLike[str], tables: Mapping[str, pd.DataFrame], attrs: Mapping[str, Any]) -> None:

@@ -20,7 +20,7 @@ import argparse
 import hashlib
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -111,10 +111,16 @@ def _phi(value: Any, path: str | os.PathLike[str]) -> float:
     return float(value)
 
 
-def run_task(task: MovieTask, folder: str, detect_workers: int) -> str:
+PROGRESS_TOPIC = "grainpipe-sweep-stage"
+"""The Dask event topic on which a worker says which stage of which movie it starts."""
+
+
+def run_task(
+    task: MovieTask, folder: str, detect_workers: int, on_stage: Callable[[str, str], None] | None = None
+) -> str:
     """One movie of a sweep into ``folder/runs/<key>.h5`` (and, synthetic, its truth's measures into
     ``folder/truth/<key>.h5``), each written beside its name and moved into place when complete; returns the
-    run file's path. This is what a Dask worker runs."""
+    run file's path. This is what a Dask worker runs; ``on_stage(key, stage)`` is called as each stage starts."""
     from pipeline.chain import run_movie, run_settings
     from pipeline.config import build
     from pipeline.metrics import MetricsConfig, measure
@@ -123,8 +129,13 @@ def run_task(task: MovieTask, folder: str, detect_workers: int) -> str:
 
     runs, truths = Path(folder, "runs"), Path(folder, "truth")
     target = runs / f"{task.key}.h5"
+
+    def say(stage: str) -> None:
+        if on_stage is not None:
+            on_stage(task.key, stage)
+
     if task.path is not None:
-        recorded = run_movie(task.path, task.config, phi=task.phi, workers=detect_workers)
+        recorded = run_movie(task.path, task.config, phi=task.phi, workers=detect_workers, on_stage=say)
 
         def measured(temporary: Path) -> None:
             recorded.save(temporary)
@@ -137,12 +148,13 @@ def run_task(task: MovieTask, folder: str, detect_workers: int) -> str:
     from synthetic.simulate import simulate
 
     scene = load_scene(task.scene, overrides=[*task.changes, f"particles.phi={task.phi}"])
+    say("simulate")
     simulation = simulate(scene)
+    say("render")
     frames: list = []
     truth = render_movie(simulation.truth, scene, frames.append, with_crlb=False)
-    result = run_movie(
-        ArrayMovie(frames, fps=scene.camera.fps, name=task.key), task.config, phi=task.phi, workers=detect_workers
-    )
+    movie = ArrayMovie(frames, fps=scene.camera.fps, name=task.key)
+    result = run_movie(movie, task.config, phi=task.phi, workers=detect_workers, on_stage=say)
     attrs = {**simulation.attrs, "diameter_px": scene.diameter_px, "mm_per_px": scene.mm_per_px}
 
     def with_truth(temporary: Path) -> None:
@@ -151,10 +163,18 @@ def run_task(task: MovieTask, folder: str, detect_workers: int) -> str:
         _sign(temporary, task)
 
     _atomically(target, with_truth)
+    say("truth")
     config = build(MetricsConfig, run_settings(task.config)["metrics"], source="metrics.toml")
     from_truth = measure(truth, scene.diameter_px, tuple(scene.camera.sensor_px), config, phi=task.phi)
     _atomically(truths / f"{task.key}.h5", lambda temporary: save(temporary, from_truth))
     return str(target)
+
+
+def _tell_client(key: str, stage: str) -> None:
+    """Say on the sweep's progress topic, from the worker running the movie, that its stage starts."""
+    from distributed import get_worker
+
+    get_worker().log_event(PROGRESS_TOPIC, (key, stage))
 
 
 def _atomically(target: Path, write) -> None:
@@ -196,10 +216,16 @@ def run_sweep(
     if resume and len(pending) < len(tasks):
         say(f"resume: {len(tasks) - len(pending)} of {len(tasks)} movies are complete; running {len(pending)}")
     cores = os.cpu_count() or 1
+    done = [0]
+
+    def stage_started(key: str, stage: str) -> None:
+        say(f"{key}: {stage} ({done[0]}/{len(pending)} movies done)")
+
     if workers == 0 or not pending:
-        for done, task in enumerate(pending, 1):
-            run_task(task, str(folder), cores)
-            say(f"movie {done}/{len(pending)} done: φ = {task.phi:g}")
+        for task in pending:
+            run_task(task, str(folder), cores, stage_started)
+            done[0] += 1
+            say(f"{task.key}: done ({done[0]}/{len(pending)} movies done)")
         return [folder / "runs" / f"{task.key}.h5" for task in tasks]
     from dask.distributed import Client, LocalCluster, as_completed
 
@@ -212,11 +238,17 @@ def run_sweep(
         )
     )
     with Client(scheduler or cluster) as client:
+        client.subscribe_topic(PROGRESS_TOPIC, lambda event: stage_started(*event[1]))
         threads = max(1, cores // max(1, len(client.scheduler_info()["workers"])))
-        futures = [client.submit(run_task, task, str(folder), threads, key=task.key, pure=False) for task in pending]
-        for done, future in enumerate(as_completed(futures), 1):
+        futures = [
+            client.submit(run_task, task, str(folder), threads, _tell_client, key=task.key, pure=False)
+            for task in pending
+        ]
+        for future in as_completed(futures):
             future.result()
-            say(f"movie {done}/{len(pending)} done: {future.key}")
+            done[0] += 1
+            say(f"{future.key}: done ({done[0]}/{len(pending)} movies done)")
+        client.unsubscribe_topic(PROGRESS_TOPIC)
     if cluster is not None:
         cluster.close()
     # A task whose worker was killed leaves its unfinished file beside the name it was to take; every task is done.

@@ -106,6 +106,18 @@ def test_phase_points_of_exact_curves_and_their_bootstrap_intervals():
     assert solidus.low <= SOLIDUS <= solidus.high and solidus.high - solidus.low < 0.02
 
 
+def test_the_strip_shows_the_most_dilute_fluid_the_middle_of_coexistence_and_the_densest_crystal():
+    from pipeline.figures import _regime_movies
+
+    curve = pd.DataFrame({"phi": [0.60, 0.68, 0.70, 0.76, 0.80]})
+    points = pd.DataFrame(
+        {"point": ["ψ6 break", "ψ6 break", "A = B"], "kind": ["phi_l", "phi_s", "phi_l"], "phi": [0.65, 0.72, 0.5]}
+    )
+    assert _regime_movies(curve, points) == [("fluid", 0), ("coexistence", 1), ("crystal", 4)]
+    unfound = points.assign(phi=[math.nan, math.nan, 0.5])  # the paper's 0.652 and 0.719 instead
+    assert _regime_movies(curve.iloc[[0, 2]], unfound) == [("fluid", 0), ("coexistence", 1)]
+
+
 def test_curve_writes_the_table_and_phase_points_of_measured_runs(tmp_path, movie):
     import shutil
     import subprocess

@@ -61,6 +61,19 @@ def test_writing_a_stage_replaces_it_and_every_later_stage(tmp_path):
     assert run.config("tracks") == "t = 2\n" and run.config("metrics") is None and run.config("detections") == "d = 1\n"
 
 
+def test_a_stage_image_stays_with_its_stage_and_is_not_a_table(tmp_path):
+    path = tmp_path / "run.h5"
+    frame = np.arange(12, dtype=np.uint8).reshape(3, 4)
+    write_stage(path, "detections", {"detections": table(5)}, images={"first_frame": frame})
+    write_stage(path, "tracks", {"tracks": table(6)})
+    run = open_run(path)
+    assert run.tables() == ["detections", "tracks"] and run.table("detections").equals(table(5))
+    stored = run.image("first_frame")
+    assert stored.dtype == np.uint8 and np.array_equal(stored, frame) and run.image("other") is None
+    write_stage(path, "detections", {"detections": table(5)})  # detected again: the old frame no longer applies
+    assert open_run(path).image("first_frame") is None
+
+
 def test_first_stage_starts_a_new_file(tmp_path):
     path = tmp_path / "run.h5"
     write_stage(path, "detections", {"detections": table(5)}, attrs={"stale": 1})

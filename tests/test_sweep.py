@@ -44,9 +44,20 @@ def test_the_video_path_curve_matches_the_truth_and_the_layer_orders(tiny_sweep)
         assert np.all(np.abs(video[name] - truth[name]) <= 0.01), name
     assert video.psi6.iloc[0] < 0.3 and video.psi6.iloc[1] > 0.7
     assert (out / "results" / "phase_points.csv").is_file() and (out / "results" / "curve.h5").is_file()
-    figures = {"lindemann", "gofr", "contact", "psi6", "zeta_map", "zeta_sections", "classes"}
+    figures = {"lindemann", "gofr", "contact", "psi6", "zeta_map", "zeta_sections", "classes", "regimes"}
     drawn = {path.name for path in (out / "results" / "figures").iterdir()}
     assert drawn == {f"{name}.{kind}" for name in figures for kind in ("png", "pdf")}
+
+
+def test_a_run_keeps_the_first_frame_its_centres_were_found_in(tiny_sweep):
+    _, out = tiny_sweep
+    run = open_run(out / "runs" / "phi_0.8000.h5")
+    image, truth = run.image("first_frame"), run.table("truth")
+    assert image.shape == (512, 512) and image.dtype == np.uint8 and run.attrs["first_frame_index"] == 0
+    # the spheres of frame 0 are bright at their centres, the plate between them dark
+    first = truth[(truth.frame == 0) & truth.x.between(1, 510) & truth.y.between(1, 510)]
+    on_centres = image[first.y.round().astype(int), first.x.round().astype(int)]
+    assert np.percentile(on_centres, 1) > 0.85 * np.percentile(image, 99) > 2 * np.percentile(image, 5)
 
 
 @pytest.mark.slow
@@ -73,7 +84,11 @@ def test_resume_redoes_only_the_movies_not_complete(tiny_sweep, tmp_path, capsys
     (tmp_path / "runs" / "phi_0.6000.h5").unlink()  # the fluid movie: the quicker of the two to redo
     kept = (tmp_path / "runs" / "phi_0.8000.h5").stat().st_mtime_ns
     status = main(["sweep", str(sweep), "-o", str(tmp_path), "--workers", "0", "--resume", "--replicates", "10"])
-    assert status == 0 and "1 of 2 movies are complete; running 1" in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert status == 0 and "1 of 2 movies are complete; running 1" in said
+    stages = [line.split(": ")[1].split(" (")[0] for line in said.splitlines() if line.startswith("phi_0.6000: ")]
+    assert stages == ["simulate", "render", "detect", "link", "metrics", "truth", "done"]
+    assert "phi_0.6000: done (1/1 movies done)" in said and "phi_0.8000" not in said
     assert (tmp_path / "runs" / "phi_0.8000.h5").stat().st_mtime_ns == kept
     redone, first = open_run(tmp_path / "runs" / "phi_0.6000.h5"), open_run(out / "runs" / "phi_0.6000.h5")
     assert redone.table("detections").equals(first.table("detections"))

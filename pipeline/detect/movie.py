@@ -63,6 +63,8 @@ class DetectionPlan:
         What the run file records of them.
     offset
         The region's corner (px), added to every position so that positions are in the whole frame's pixels.
+    first_frame
+        The first frame detected, as read (the region only): the run file keeps it to show what was seen.
     """
 
     movie: MovieReader
@@ -71,6 +73,7 @@ class DetectionPlan:
     notes: list[Note]
     attrs: dict[str, Any]
     offset: np.ndarray
+    first_frame: np.ndarray = field(repr=False)
     detected_frames: int = 0
     detected_rows: int = 0
     broken: MovieBroken | None = field(default=None, repr=False)
@@ -125,6 +128,8 @@ class Detections:
         The decisions made and what was seen, as :class:`Note`.
     attrs
         What a run file records of them (:func:`pipeline.store.write_stage`).
+    first_frame
+        The first frame detected, as read (the region only; positions in ``table`` are the whole frame's).
     broken
         Where and why the movie broke part-way (the table then ends before that frame), or None.
     """
@@ -133,12 +138,17 @@ class Detections:
     config: DetectConfig
     notes: tuple[Note, ...]
     attrs: Mapping[str, Any]
+    first_frame: np.ndarray = field(repr=False)
     broken: str | None = None
     stage: ClassVar[str] = "detections"
 
     def tables(self) -> dict[str, pd.DataFrame]:
         """The run file's tables of this stage, by name (:func:`pipeline.store.save`)."""
         return {"detections": self.table}
+
+    def images(self) -> dict[str, np.ndarray]:
+        """The run file's images of this stage, by name (:func:`pipeline.store.save`)."""
+        return {"first_frame": self.first_frame}
 
     @property
     def diameter_px(self) -> float:
@@ -210,6 +220,7 @@ def detect_movie(
         config=plan.config,
         notes=tuple(plan.notes),
         attrs={**plan.attrs, "detected_frames": plan.detected_frames},
+        first_frame=plan.first_frame,
         broken=str(plan.broken) if plan.broken else None,
     )
 
@@ -318,6 +329,7 @@ def _decide(
         "frame_px": [int(width), int(height)],
         "flat_field": light is not None,
         "plate_map": plate is not None,
+        "first_frame_index": int(start),
     }
     if selection.rows or selection.columns:
         columns = selection.columns or (0, width)
@@ -328,7 +340,7 @@ def _decide(
     x0 = selection.columns[0] if selection.columns else 0
     y0 = selection.rows[0] if selection.rows else 0
     offset = np.array([x0, y0, 0, 0, 0, 0, 0], dtype=float)
-    return DetectionPlan(reader, config, locator, notes, attrs, offset)
+    return DetectionPlan(reader, config, locator, notes, attrs, offset, first)
 
 
 def _flat_fielded(

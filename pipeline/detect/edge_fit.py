@@ -735,4 +735,7 @@ class FastLocator(Locator):
             config.fast_last_stride,
             saturation(frame.dtype),
         )
-        return refine(frame, search, model, plate, top, config.fast_steps, self.area)
+        # One pixel type for the compiled fit, whatever the movie's: numba compiles the whole chain of kernels under
+        # refine once per type (a minute on a fresh install), and float32 holds every 8- and 16-bit value exactly.
+        pixels = np.ascontiguousarray(frame, dtype=np.float32)
+        return refine(pixels, search, model, plate, top, config.fast_steps, self.area)

@@ -115,6 +115,20 @@ def test_missing_and_foreign_files_are_named(tmp_path):
         open_run(tmp_path / "run.h5").table("gofr")
 
 
+def test_info_into_a_closed_pipe_stops_quietly(tmp_path):
+    """``grainpipe info RUN.h5 | head`` : the reader goes away before the command writes; no traceback."""
+    import subprocess
+    import sys
+
+    path = tmp_path / "run.h5"
+    write_stage(path, "detections", {"detections": table(5)}, attrs={"fps": 840.0})
+    command = [sys.executable, "-c", "from pipeline.cli import entry; entry()", "info", str(path)]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process.stdout.close()  # before the interpreter has even imported the package
+    error = process.stderr.read()
+    assert process.wait(timeout=120) == 0 and error == ""
+
+
 def test_info_and_export_commands(tmp_path, capsys):
     path = tmp_path / "run.h5"
     frame = table(20)

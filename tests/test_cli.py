@@ -39,11 +39,16 @@ def test_simulate_writes_truth_and_attributes(tmp_path):
     assert np.isfinite(truth.to_numpy()).all()
 
 
-def test_every_subcommand_has_help():
+def test_every_subcommand_has_help(capsys):
+    """Each subcommand's help in this process (a fresh interpreter per command costs seconds each), and the
+    console entry's own in a fresh one."""
     for command in discover_commands():
-        result = grainpipe(command.name, "--help")
-        assert result.returncode == 0, command.name
-        assert "--quiet" in result.stdout
+        with pytest.raises(SystemExit) as stopped:
+            main([command.name, "--help"])
+        assert stopped.value.code == 0, command.name
+        assert "--quiet" in capsys.readouterr().out, command.name
+    result = grainpipe("--help")
+    assert result.returncode == 0 and all(command.name in result.stdout for command in discover_commands())
 
 
 @pytest.mark.parametrize(

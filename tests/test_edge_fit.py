@@ -213,6 +213,7 @@ def test_uneven_light_is_found_on_a_textured_plate_too():
     assert light is not None and np.max(np.abs(light / truth - 1.0)) < 0.05  # 3.1 %
 
 
+@pytest.mark.slow  # it simulates 0.9 s of an out-of-plane layer (two minutes here)
 def test_a_brightness_that_follows_the_heights_is_not_taken_for_light():
     """Out of the focal plane the spheres' brightness follows their height, which a cubic in x and y can fit beyond
     chance (it does on this frame); the plate between them stays flat, so no flat field is applied."""

@@ -146,6 +146,7 @@ def test_window_record_keeps_spheres_that_can_appear_in_the_frame(fluid_run):
     assert first.x == pytest.approx((first.x_mm - windowed.window_origin_mm[0]) / windowed.mm_per_px - 0.5)
 
 
+@pytest.mark.slow
 def test_out_of_plane_lets_pairs_overlap_in_projection_down_to_08_d():
     # Projected, the layer is a fluid at 0.72: no need to approach it slowly.
     scene = small_scene(
@@ -205,6 +206,7 @@ def test_most_seeds_order_at_080():
     assert ordered >= 7
 
 
+@pytest.mark.slow
 def test_the_densest_start_is_overlap_free():
     """φ = 0.85, the densest start the simulator makes: overlaps stay within the same budget."""
     scene = small_scene("particles.phi=0.85", 'run.record="cell"', "run.frames=10")

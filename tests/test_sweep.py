@@ -94,6 +94,22 @@ def test_resume_redoes_only_the_movies_not_complete(tiny_sweep, tmp_path, capsys
     assert redone.table("detections").equals(first.table("detections"))
 
 
+def test_a_recorded_sweep_runs_each_movie_as_grainpipe_run_does(tmp_path, movie):
+    _, avi = movie
+    sweep, out = tmp_path / "lab.toml", tmp_path / "out"
+    entries = "".join(f'[[movie]]\npath = "{avi.as_posix()}"\nphi = {phi}\n\n' for phi in (0.72, 0.70))
+    sweep.write_text(entries + "[detect]\ndiameter_px = 40.65\n")
+    assert main(["sweep", str(sweep), "-o", str(out), "--workers", "0", "--replicates", "5", "--quiet"]) == 0
+    alone = tmp_path / "alone.h5"
+    assert main(["run", str(avi), "-o", str(alone), "--phi", "0.72", "--diameter-px", "40.65", "--quiet"]) == 0
+    swept, alone = open_run(out / "runs" / "phi_0.7200.h5"), open_run(alone)
+    assert swept.tables() == alone.tables()
+    for name in alone.tables():
+        assert swept.table(name).equals(alone.table(name)), name
+    assert pd.read_csv(out / "results" / "curve.csv").phi.tolist() == [0.70, 0.72]
+    assert not (out / "truth").exists()
+
+
 @pytest.mark.parametrize(
     ("text", "problem"),
     [

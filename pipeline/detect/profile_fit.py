@@ -392,6 +392,7 @@ class ProfileLocator(Locator):
             return np.zeros((0, DETECTION_COLUMNS))
         start_x, start_y, plate = found
         x, y = start_x.copy(), start_y.copy()
+        frame = np.ascontiguousarray(frame, dtype=np.float32)  # one pixel type: the kernels compile once
         # Only overlapping projections are closer than 2R; their shared pixels are left out of both fits.
         starts, near = neighbours(x, y, 2.0 * self.radius)
         cover = 2.0 * self.radius - self.region

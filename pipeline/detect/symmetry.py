@@ -442,6 +442,7 @@ class SymmetryLocator(Locator):
         if not len(start_x):
             return np.zeros((0, DETECTION_COLUMNS))
         starts, near = neighbours(start_x, start_y, 2.0 * (self.radius + MASK_MARGIN_PX))
+        frame = np.ascontiguousarray(frame, dtype=np.float32)  # one pixel type: the kernels compile once
         # Twice: the second time from the first's centres, with the Voronoi cells drawn about them.
         x, y = start_x.copy(), start_y.copy()
         for final in (False, True):

@@ -421,6 +421,10 @@ class Tracks:
         """The run file's tables of this stage, by name (:func:`pipeline.store.save`)."""
         return {"tracks": self.table}
 
+    def images(self) -> dict[str, np.ndarray]:
+        """The run file's images of this stage: none (:func:`pipeline.store.save`)."""
+        return {}
+
     @property
     def search_range_px(self) -> float:
         return float(self.attrs["search_range_px"])

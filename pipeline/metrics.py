@@ -542,6 +542,10 @@ class MovieResult:
     attrs: dict[str, Any]
     stage: ClassVar[str] = "metrics"
 
+    def images(self) -> dict[str, np.ndarray]:
+        """The run file's images of this stage: none (:func:`pipeline.store.save`)."""
+        return {}
+
     def tables(self) -> dict[str, pd.DataFrame]:
         """The tables a run file's ``metrics`` group holds, by name."""
         return {

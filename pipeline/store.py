@@ -380,13 +380,14 @@ def _write_streamed_table(group: h5py.Group, table: StreamedTable, rows_per_chun
 def save(path: str | os.PathLike[str], result: Any) -> None:
     """Write what a stage's Python call returned into a run file, as its command would (atomically; the stage's group
     and every later one are replaced): :class:`pipeline.detect.Detections`, :class:`pipeline.link.Tracks` or
-    :class:`pipeline.metrics.MovieResult`, each of which names its ``stage`` and gives its ``tables()``, ``attrs``
-    and ``config`` (and, detections, ``images()``)."""
+    :class:`pipeline.metrics.MovieResult`, each of which names its ``stage`` and gives its ``tables()``, ``attrs``,
+    ``config`` and ``images()``."""
     from pipeline.config import to_mapping, to_toml
 
     config_toml = to_toml(to_mapping(result.config))
-    images = result.images() if hasattr(result, "images") else None
-    write_stage(path, result.stage, result.tables(), attrs=result.attrs, config_toml=config_toml, images=images)
+    write_stage(
+        path, result.stage, result.tables(), attrs=result.attrs, config_toml=config_toml, images=result.images()
+    )
 
 
 def write_tables(path: str | os.PathLike[str], tables: Mapping[str, pd.DataFrame], attrs: Mapping[str, Any]) -> None:

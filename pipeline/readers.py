@@ -489,6 +489,33 @@ class ArrayMovie(MovieReader):
             yield index, frame
 
 
+class MappedMovie(MovieReader):
+    """Another reader's frames passed through ``prepare`` (frame → frame of the same shape, float32), with the
+    other's file, selection and attributes: how detection hands every stage the frames it prepared
+    (:mod:`pipeline.detect.appearance`)."""
+
+    def __init__(self, reader: MovieReader, prepare) -> None:
+        super().__init__(reader.path, reader.frame_count, reader.full_shape, np.dtype(np.float32), reader.colour)
+        self.inner = reader
+        self.selection = reader.selection
+        self.attrs = reader.attrs
+        self._prepare = prepare
+
+    def select(self, selection: Selection) -> MovieReader:
+        self.selection = self.inner.select(selection).selection
+        return self
+
+    def read(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
+        for index, frame in self.inner.read(start, stop):
+            yield index, self._prepare(frame)
+
+    def _frames(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
+        return self.inner._frames(start, stop)
+
+    def close(self) -> None:
+        self.inner.close()
+
+
 def movie_of(source, selection: Selection | None = None) -> MovieReader:
     """A reader for a movie file or folder (:func:`open_movie`), a reader already open (with ``selection`` applied),
     or frames in memory (:class:`ArrayMovie`)."""

@@ -20,7 +20,7 @@ does less work than grainpipe does. It also reports how far freud's local ψ6 is
 locating every sphere — for the paper window (512², φ = 0.72; the disk look and the specular one) and a wide 1024²
 view of a larger cell (≈ 5000 spheres of 14 px): frames per second against the bare decode rate of the same file
 (the anchor) and against ``trackpy.locate`` on the same frames (the ``bench`` extra), with each method's recall,
-precision and median |error| / CRLB.
+precision and σ / CRLB (robust and RMS, 1 at the bound).
 
 ``grainpipe bench simulate`` measures
 
@@ -618,8 +618,8 @@ def bench_detect(repeats: int, frames: int) -> str:
                 f"methods and trackpy: the first {few}), decoding included; median of {repeats}",
                 "",
                 "| method | frames/s | ratio to decode | ratio to trackpy | recall | precision "
-                r"| median \|error\| / CRLB (x, y) |",
-                "|---|---|---|---|---|---|---|",
+                "| σ / CRLB, robust (x, y) | σ / CRLB, RMS (x, y) |",
+                "|---|---|---|---|---|---|---|---|",
             ]
             rates: dict[str, list[float]] = {"decode": []}
             found = {}
@@ -631,7 +631,7 @@ def bench_detect(repeats: int, frames: int) -> str:
                     found[name] = table
             decode = statistics.median(rates["decode"])
             trackpy_rate = statistics.median(rates["trackpy.locate, 1 process"])
-            lines.append(f"| grainpipe's reader alone (anchor) | {decode:.0f} | 1.00 | | | | |")
+            lines.append(f"| grainpipe's reader alone (anchor) | {decode:.0f} | 1.00 | | | | | |")
             for name, (_, _, count) in methods.items():
                 rate = statistics.median(rates[name])
                 shown = truth[truth.frame < truth.frame.min() + count]
@@ -640,8 +640,10 @@ def bench_detect(repeats: int, frames: int) -> str:
                     f"| {name} | {rate:.1f} | {rate / decode:.3f} | {rate / trackpy_rate:.1f} | "
                     f"{result['recall']:.5f} | {result['precision']:.5f} | "
                     # A method that matched no sphere has no error to show.
-                    f"{result.get('median_error_over_crlb_x', np.nan):.2f}, "
-                    f"{result.get('median_error_over_crlb_y', np.nan):.2f} |"
+                    f"{result.get('sigma_over_crlb_robust_x', np.nan):.2f}, "
+                    f"{result.get('sigma_over_crlb_robust_y', np.nan):.2f} | "
+                    f"{result.get('sigma_over_crlb_rms_x', np.nan):.2f}, "
+                    f"{result.get('sigma_over_crlb_rms_y', np.nan):.2f} |"
                 )
             lines.append("")
     return "\n".join(lines)

@@ -34,7 +34,9 @@ FIXED_BY_SIMULATION = (
 
 def _add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "scene", metavar="SCENE.toml", help="scene file, or the name of a scene shipped with grainpipe (paper, small)"
+        "scene",
+        metavar="SCENE.toml",
+        help="scene file, or the name of a scene shipped with grainpipe (paper, small, backlit)",
     )
     parser.add_argument("-o", "--output", required=True, metavar="TRUTH.h5", help="run file to write")
     parser.add_argument("--phi", type=float, help="filling fraction φ = N (D/2R)² (overrides particles.phi)")

@@ -5,8 +5,10 @@ a detection claimed twice goes to the nearer sphere. Figures count the spheres w
 the frame (the others are partly outside it):
 
 * recall (true spheres matched) and precision (detections that match a true sphere);
-* per axis: bias (mean error), RMS error, the median of |error| / CRLB (an efficient estimator gives 0.674), and the
-  calibration of ``ep``: the robust standard deviation (1.4826 × median absolute deviation) of error / ``ep`` over
+* per axis: bias (mean error), RMS error, the error's width in units of each sphere's CRLB, σ / CRLB, robust (the
+  standard deviation of a normal distribution of the same median absolute deviation: 1.4826 × MAD of error / CRLB)
+  and RMS (√mean((error / CRLB)²), which the tail of large errors raises), both 1 for an efficient estimator; the
+  calibration of ``ep``: the robust standard deviation of error / ``ep`` over
   the spheres (1 when each sphere's ``ep`` is its standard error), with the fraction of spheres whose error exceeds
   5 ``ep`` (6 × 10⁻⁷ for normal errors), the tail that a robust width does not show;
 * pixel locking: a χ² test that the fractional parts of the detected positions are uniform (10 bins).
@@ -36,6 +38,9 @@ from pipeline.config import build, parse_toml, stage_settings
 from pipeline.errors import InputError
 from pipeline.metrics import MetricsConfig, MovieResult, Window, measure
 from pipeline.store import open_run
+
+ROBUST_SIGMA = 1.4826
+"""The standard deviation of a normal distribution in units of its median absolute deviation."""
 
 
 @dataclass(frozen=True)
@@ -101,11 +106,13 @@ def figures(matches: Matches, diameter_px: float, shape: tuple[int, int]) -> dic
         result[f"rms_{axis}"] = float(np.sqrt(np.mean(error**2))) if len(error) else np.nan
         bound = f"crlb_{axis}"
         if bound in truth and len(error):
-            result[f"median_error_over_crlb_{axis}"] = float(np.median(np.abs(error) / truth[bound].to_numpy()[inside]))
+            scaled = error / truth[bound].to_numpy()[inside]
+            spread = np.median(np.abs(scaled - np.median(scaled)))
+            result[f"sigma_over_crlb_robust_{axis}"] = float(ROBUST_SIGMA * spread)
+            result[f"sigma_over_crlb_rms_{axis}"] = float(np.sqrt(np.mean(scaled**2)))
         if "ep" in found and len(error):
             scaled = error / found.ep.to_numpy()[inside]
-            # 1.4826 × the median absolute deviation is the standard deviation of a normal distribution
-            result[f"error_over_ep_{axis}"] = float(1.4826 * np.median(np.abs(scaled - np.median(scaled))))
+            result[f"error_over_ep_{axis}"] = float(ROBUST_SIGMA * np.median(np.abs(scaled - np.median(scaled))))
             result[f"error_beyond_5ep_{axis}"] = float(np.mean(np.abs(scaled) > 5.0))
         fraction = np.mod(found[axis].to_numpy()[inside], 1.0)
         counts = np.histogram(fraction, bins=10, range=(0.0, 1.0))[0]

@@ -44,10 +44,23 @@ def test_known_offsets_give_exact_figures():
     result = figures(match(detections, truth, D, SHAPE), D, SHAPE)
     assert result["recall"] == 1.0 and result["precision"] == 1.0
     assert result["bias_x"] == pytest.approx(0.03) and result["bias_y"] == pytest.approx(-0.01)
-    assert result["median_error_over_crlb_x"] == pytest.approx(3.0) and result[
-        "median_error_over_crlb_y"
-    ] == pytest.approx(0.5)
+    # Every error alike: the RMS is error / CRLB, the robust width (about the median) none.
+    assert result["sigma_over_crlb_rms_x"] == pytest.approx(3.0)
+    assert result["sigma_over_crlb_rms_y"] == pytest.approx(0.5)
+    assert result["sigma_over_crlb_robust_x"] == pytest.approx(0.0, abs=1e-9)
     assert result["error_over_ep_x"] == pytest.approx(0.0) and result["error_beyond_5ep_x"] == 0.0  # errors all equal
+
+
+def test_sigma_over_crlb_is_one_for_errors_at_the_bound():
+    truth = truth_table(frames=40)
+    rng = np.random.default_rng(5)
+    detections = truth[["frame", "x", "y"]].copy()
+    detections["x"] += truth.crlb_x * rng.normal(size=len(truth))
+    detections["y"] += 2.0 * truth.crlb_y * rng.normal(size=len(truth))
+    result = figures(match(detections, truth, D, SHAPE), D, SHAPE)
+    for kind in ("robust", "rms"):
+        assert result[f"sigma_over_crlb_{kind}_x"] == pytest.approx(1.0, rel=0.1)
+        assert result[f"sigma_over_crlb_{kind}_y"] == pytest.approx(2.0, rel=0.1)
 
 
 def test_ep_calibration_is_the_width_of_error_over_ep():

@@ -33,25 +33,15 @@ PLATE_BARE = 0.99
 """A pixel whose transmittance through the spheres found exceeds this shows the plate alone."""
 
 
-def estimate_illumination(frame: np.ndarray, locator: Locator) -> np.ndarray | None:
-    """The frame's relative illumination L(x, y) (mean 1 over the frame), or None where it is uniform or cannot be
-    told.
-
-    Every sphere's fitted signal A − B is proportional to the light that falls on it; a cubic polynomial in x and y is
-    fitted to the signals of the spheres at least D/2 inside the frame by least squares, once more without those
-    3 standard deviations off, and kept if it fits them significantly better than a constant
-    (:data:`ILLUMINATION_SIGNIFICANCE`) and if the plate between the spheres follows it: the regression of the bare
-    plate's pixels (transmittance above :data:`PLATE_BARE` through the spheres found in the frame divided by L, at
-    least R inside the frame) on L must have a relative
-    slope above :data:`ILLUMINATION_PLATE_SLOPE` (real light gives 1; the spheres' brightness following their height,
-    0).
-    Needs :data:`ILLUMINATION_MIN_SPHERES` spheres; the plate test needs :data:`ILLUMINATION_MIN_PLATE_PX` bare pixels.
-    """
+def signal_illumination(table: np.ndarray, shape: tuple[int, int], radius: float) -> np.ndarray | None:
+    """The relative illumination L(x, y) (mean 1 over a frame of ``shape``) that the spheres' fitted signals A − B
+    (rows of :data:`pipeline.detect.locator.COLUMNS`) follow: a polynomial of degree :data:`ILLUMINATION_DEGREE`
+    in x and y fitted by least squares to the spheres at least ``radius`` inside the frame, once more without those
+    3 standard deviations off, kept if it fits them significantly better than a constant
+    (:data:`ILLUMINATION_SIGNIFICANCE`, F test) and positive everywhere; None otherwise (float32)."""
     from scipy.stats import f as f_distribution  # imported on use: it is slow to import
 
-    table = locator.locate_array(frame)
-    height, width = frame.shape
-    radius = 0.5 * locator.config.diameter_px
+    height, width = shape
     x, y, signal = table[:, 0], table[:, 1], table[:, 5]
     inside = (x >= radius) & (x <= width - 1 - radius) & (y >= radius) & (y <= height - 1 - radius)
     x, y, signal = x[inside], y[inside], signal[inside]
@@ -85,6 +75,26 @@ def estimate_illumination(frame: np.ndarray, locator: Locator) -> np.ndarray | N
         light += coefficient * (u**i * v**j)
     light /= light.mean()
     if not np.all(light > 0.05):
+        return None
+    return light.astype(np.float32)
+
+
+def estimate_illumination(frame: np.ndarray, locator: Locator) -> np.ndarray | None:
+    """The frame's relative illumination L(x, y) (mean 1 over the frame), or None where it is uniform or cannot be
+    told.
+
+    Every sphere's fitted signal A − B is proportional to the light that falls on it; a cubic polynomial in x and y is
+    fitted to the signals of the spheres at least D/2 inside the frame by least squares, once more without those
+    3 standard deviations off, and kept if it fits them significantly better than a constant
+    (:data:`ILLUMINATION_SIGNIFICANCE`) and if the plate between the spheres follows it: the regression of the bare
+    plate's pixels (transmittance above :data:`PLATE_BARE` through the spheres found in the frame divided by L, at
+    least R inside the frame) on L must have a relative
+    slope above :data:`ILLUMINATION_PLATE_SLOPE` (real light gives 1; the spheres' brightness following their height,
+    0).
+    Needs :data:`ILLUMINATION_MIN_SPHERES` spheres; the plate test needs :data:`ILLUMINATION_MIN_PLATE_PX` bare pixels.
+    """
+    light = signal_illumination(locator.locate_array(frame), frame.shape, 0.5 * locator.config.diameter_px)
+    if light is None:
         return None
     # Light falls on the plate too; a brightness that follows the spheres alone (their heights, out of the focal
     # plane) leaves the plate flat. The plate is where no sphere is found in the frame divided by the light: dim

@@ -14,6 +14,9 @@ METHODS = ("fast", "accurate", "profile", "centroid", "radial-symmetry")
 class DetectConfig:
     """Detection parameters (defaults in ``configs/detect.toml``).
 
+    ``polarity`` says whether the spheres are brighter than the plate (``bright``), darker (``dark``, back-lit), or
+    that the first frame decides (``auto``; :mod:`pipeline.detect.appearance`).
+
     ``method`` is one of :data:`METHODS` (:mod:`pipeline.detect`; the model-free methods use only D,
     ``separation_diameters`` and ``threshold``, the profile method ``edge_width_px`` too, to keep its fit 2w inside
     the outline). ``diameter_px`` and ``edge_width_px`` describe the ideal particle fitted, [1 − tanh((r − D/2)/w)]/2
@@ -27,6 +30,7 @@ class DetectConfig:
     """
 
     method: Literal["fast", "accurate", "profile", "centroid", "radial-symmetry"]
+    polarity: Literal["auto", "bright", "dark"]
     diameter_px: float = bounded(ge=0)
     edge_width_px: float = bounded(gt=0)
     look: Literal["disk"]

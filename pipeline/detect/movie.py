@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.config import build, merge, stage_settings, to_mapping
+from pipeline.detect.appearance import Appearance, decide_appearance, decide_polarity, inverted
 from pipeline.detect.background import FlatFielded, estimate_illumination, estimate_plate
 from pipeline.detect.config import DetectConfig
 from pipeline.detect.diameter import estimated_diameter
@@ -28,7 +29,7 @@ from pipeline.detect.look import look_note, method_for_look
 from pipeline.detect.methods import make_locator
 from pipeline.errors import InputError
 from pipeline.parallel import ordered_map
-from pipeline.readers import MovieBroken, MovieReader, Selection, movie_of
+from pipeline.readers import MappedMovie, MovieBroken, MovieReader, Selection, movie_of
 
 ROWS_PER_CHUNK = 1 << 16
 """Detections are handed on in chunks of at least this many rows (and one frame's at most more)."""
@@ -38,8 +39,8 @@ PLATE_FRAMES = 100
 
 @dataclass(frozen=True)
 class Note:
-    """A decision detection made, or something it saw, in words: ``topic`` is one of ``colour``, ``diameter``,
-    ``method``, ``light``, ``plate`` and ``look``."""
+    """A decision detection made, or something it saw, in words: ``topic`` is one of ``colour``, ``polarity``,
+    ``diameter``, ``method``, ``light``, ``plate`` and ``look``."""
 
     topic: str
     text: str
@@ -274,11 +275,17 @@ def _decide(
     notes = []
     if reader.colour:
         notes.append(Note("colour", f"{reader.path} is in colour; frames are converted to grey"))
-    first = reader.first_frame()
+    as_read = reader.first_frame()
+    appearance, estimate = _appearance(reader, config, as_read, notes)
+    if appearance.changes_frames:
+        reader = MappedMovie(reader, appearance.prepare)
+    first = appearance.prepare(as_read)
     estimated = config.diameter_px == 0
     if estimated:
         try:
-            diameter, how = estimated_diameter(first, config)
+            # D again on the frame prepared, unless it is the one the polarity was told on.
+            reused = estimate is not None and not appearance.changes_frames
+            diameter, how = estimate if reused else estimated_diameter(first, config)
         except ValueError as error:
             raise InputError(reader.path, f"frame {start}: cannot estimate D ({error}); give --diameter-px") from None
         config = dataclasses.replace(config, diameter_px=diameter)
@@ -330,6 +337,8 @@ def _decide(
         "flat_field": light is not None,
         "plate_map": plate is not None,
         "first_frame_index": int(start),
+        "polarity": "dark" if appearance.dark else "bright",
+        "plate_subtracted": bool(appearance.level is not None and not appearance.dark),
     }
     if selection.rows or selection.columns:
         columns = selection.columns or (0, width)
@@ -340,7 +349,54 @@ def _decide(
     x0 = selection.columns[0] if selection.columns else 0
     y0 = selection.rows[0] if selection.rows else 0
     offset = np.array([x0, y0, 0, 0, 0, 0, 0], dtype=float)
-    return DetectionPlan(reader, config, locator, notes, attrs, offset, first)
+    return DetectionPlan(reader, config, locator, notes, attrs, offset, as_read)
+
+
+def _appearance(
+    reader: MovieReader, config: DetectConfig, frame: np.ndarray, notes: list[Note]
+) -> tuple[Appearance, tuple[float, str] | None]:
+    """How the frames are prepared (:mod:`pipeline.detect.appearance`): the polarity as configured or decided from
+    ``frame`` (the first frame as read), and the back-light or uneven plate taken out; and D as estimated on the
+    frame of that polarity, where D is not known."""
+    start = reader.selection.start
+    estimate = None
+    try:
+        if config.polarity == "auto":
+            polarity = decide_polarity(frame, config)
+            dark, estimate = polarity.dark, polarity.diameter
+        else:
+            dark = config.polarity == "dark"
+            if not config.diameter_px:
+                estimate = estimated_diameter(inverted(frame) if dark else frame, config)
+    except ValueError as error:
+        raise InputError(reader.path, f"frame {start}: cannot estimate D ({error}); give --diameter-px") from None
+    appearance = decide_appearance(frame, config, dark, estimate[0] if estimate else config.diameter_px)
+    if appearance.dark:
+        low, high = np.percentile(appearance.level, [1, 99])
+        why = (
+            f"{polarity.share_inverted:.0%} of the disks found in the inverted frame is bright, "
+            f"{polarity.share_as_is:.0%} as it is"
+            if config.polarity == "auto"
+            else "polarity = dark"
+        )
+        notes.append(
+            Note(
+                "polarity",
+                f"the spheres of frame {start} are darker than the plate, back-lit ({why}); frames are divided by the "
+                f"back-light ({low:.3f}–{high:.3f} of its mean, 1st–99th percentile) and inverted "
+                "(--set polarity=bright to keep them)",
+            )
+        )
+    elif appearance.level is not None:
+        low, high = np.percentile(appearance.level, [1, 99])
+        notes.append(
+            Note(
+                "plate",
+                f"the plate's level varies across frame {start} ({low:.1f}–{high:.1f}, 1st–99th percentile); it is "
+                "subtracted from every frame",
+            )
+        )
+    return appearance, estimate
 
 
 def _flat_fielded(

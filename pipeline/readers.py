@@ -3,12 +3,15 @@
 Formats, by extension (a folder is an image sequence):
 
 * ``.avi .mp4 .mov .mkv``: OpenCV (FFmpeg); colour frames are converted to grey (ITU-R BT.601 weights).
-* ``.tif .tiff``: multi-page TIFF through tifffile, 8- or 16-bit, one page per frame.
+* ``.tif .tiff``: multi-page TIFF through tifffile, 8- or 16-bit (12-bit data in the low or the high bits of
+  16-bit words is read as stored), one page per frame: ImageJ hyperstacks and BigTIFF, uncompressed or compressed
+  (LZW, Deflate, PackBits, JPEG and the rest of imagecodecs' codecs).
 * ``.h5 .hdf5``: an HDF5 frame stack, the dataset ``frames`` (frames × height × width) or the file's only 3-D
   dataset.
 * ``.cine``: Phantom cine files (Vision Research), uncompressed 8- and 16-bit grey, 12-bit packed, or 24-bit colour;
   frame rate and per-frame timestamps from the file (:class:`CineReader`).
-* a folder of numbered ``.png .tif .tiff .bmp`` images, in natural order (``img2.png`` before ``img10.png``).
+* a folder of numbered ``.png .tif .tiff .bmp`` images (8- or 16-bit), in natural order (``img2.png`` before
+  ``img10.png``).
 
 :func:`open_movie` checks that the file can be read and knows its frame count before any frame is used; iterating a
 reader yields ``(index, frame)``. A file that breaks part-way (a truncated or corrupt movie) raises

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import re
+from pathlib import Path
 
 import cv2
 import h5py
@@ -222,3 +225,60 @@ def test_cines_grainpipe_cannot_read_are_named(tmp_path):
     short.write_bytes(short.read_bytes()[:200])
     with pytest.raises(InputError, match="beyond the end of the file"):
         open_movie(short)
+
+
+def _stack(dtype=np.uint16, high=65536, count=5, shape=(40, 56), seed=3):
+    return np.random.default_rng(seed).integers(0, high, (count, *shape)).astype(dtype)
+
+
+@pytest.mark.parametrize("compression", [None, "lzw", "zlib", "packbits"])
+@pytest.mark.parametrize("bits", ["16", "12 in the low bits", "12 in the high bits"])
+def test_compressed_tiffs_read_equal_to_their_pixels(tmp_path, compression, bits):
+    stack = _stack(high=4096 if bits.startswith("12") else 65536)
+    if bits == "12 in the high bits":
+        stack = stack << 4  # what many 12-bit cameras write: values in steps of 16
+    path = tmp_path / "movie.tif"
+    tifffile.imwrite(path, stack, compression=compression, photometric="minisblack")
+    assert np.array_equal(np.stack(read_all(path)), stack)
+
+
+def test_jpeg_compressed_tiff_reads_as_its_decoder_gives_it(tmp_path):
+    stack = _stack(np.uint8, 256, shape=(64, 64))
+    path = tmp_path / "movie.tif"
+    tifffile.imwrite(path, stack, compression="jpeg", photometric="minisblack")
+    assert np.array_equal(np.stack(read_all(path)), tifffile.imread(path))
+
+
+def test_imagej_hyperstack_and_bigtiff_read_frame_by_frame(tmp_path):
+    stack = _stack()
+    hyperstack = tmp_path / "hyper.tif"
+    tifffile.imwrite(hyperstack, stack[:, None, None], imagej=True, metadata={"axes": "TZCYX"})
+    big = tmp_path / "big.tif"
+    tifffile.imwrite(big, stack, bigtiff=True, compression="zlib")
+    for path in (hyperstack, big):
+        assert np.array_equal(np.stack(read_all(path)), stack)
+
+
+def test_folder_of_16_bit_pngs_reads_exactly(tmp_path):
+    stack = _stack()
+    for index, frame in enumerate(stack):
+        cv2.imwrite(str(tmp_path / f"frame_{index}.png"), frame)
+    with open_movie(tmp_path) as movie:
+        assert movie.dtype == np.uint16
+    assert np.array_equal(np.stack(read_all(tmp_path)), stack)
+
+
+REAL = Path(__file__).parent / "data" / "real"
+
+
+@pytest.mark.parametrize("name", ["cine_legacy.cine", "cine_781.cine"])
+def test_real_phantom_cines_read_as_pims_reads_them(name):
+    """Two cine files from real Phantom cameras (2008 and 2019), frame for frame as pims 0.7 reads them (its
+    answer kept in ``cine_pims.json``: each frame's SHA-256, the frame rate and the times from the first frame)."""
+    reference = json.loads((REAL / "cine_pims.json").read_text())[name]
+    with open_movie(REAL / name) as movie:
+        assert len(movie) == reference["frames"] and movie.attrs["fps"] == reference["frame_rate"]
+        assert list(movie.shape) == reference["shape"] and movie.dtype == np.dtype(reference["dtype"])
+        digests = [hashlib.sha256(np.ascontiguousarray(frame).tobytes()).hexdigest() for _, frame in movie]
+        assert digests == reference["sha256"]
+        assert np.allclose(movie.timestamps_s, reference["seconds_from_first"], rtol=0, atol=1e-6)

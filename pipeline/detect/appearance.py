@@ -20,7 +20,9 @@ polynomial fitted to it (R. C. Gonzalez & R. E. Woods, *Digital Image Processing
 Which way the contrast runs, when the configuration leaves it to the movie (``polarity = "auto"``): the first frame
 and its inverse are each detected with the fast method, and the spheres are taken to be dark when the disks found in
 the inverse are the brighter (:func:`pipeline.detect.look.bright_share`: about 0.9 where the disks are spheres, far
-less where they are the gaps between them).
+less where they are the gaps between them) and their middles are darker than the plate in the frame as it is (the
+body of a specular sphere inside its highlight ring is a bright disk in the inverse too, but not darker than the
+plate).
 """
 
 from __future__ import annotations
@@ -148,7 +150,8 @@ class Polarity:
 def decide_polarity(frame: np.ndarray, config: DetectConfig) -> Polarity:
     """Whether the spheres of ``frame`` are darker than the plate: the fast method's disks in the frame and in its
     inverse (:func:`inverted`), each with D as given or estimated on that frame, and the bright share of each
-    (:func:`pipeline.detect.look.bright_share`); the spheres are dark when the inverse's is the higher.
+    (:func:`pipeline.detect.look.bright_share`); the spheres are dark when the inverse's is the higher and the
+    middles of its disks are darker than the plate in the frame as it is (:func:`darker_than_plate`).
 
     Raises
     ------
@@ -156,6 +159,7 @@ def decide_polarity(frame: np.ndarray, config: DetectConfig) -> Polarity:
         If D is not given and cannot be estimated on either frame.
     """
     shares, diameters, problems = [], [], []
+    inverse_table = np.zeros((0, 2))
     for image in (frame, inverted(frame)):
         estimate = None
         if not config.diameter_px:
@@ -168,13 +172,39 @@ def decide_polarity(frame: np.ndarray, config: DetectConfig) -> Polarity:
                 continue
         diameter = estimate[0] if estimate else config.diameter_px
         chosen = dataclasses.replace(config, method="fast", diameter_px=diameter)
-        share = bright_share(image, FastLocator(chosen).locate_array(image), diameter)
+        table = FastLocator(chosen).locate_array(image)
+        share = bright_share(image, table, diameter)
         shares.append(share if np.isfinite(share) else -1.0)
         diameters.append(estimate)
+        inverse_table = table
     if len(problems) == 2:
         raise ValueError(problems[0])
-    dark = shares[1] > shares[0]
+    dark = shares[1] > shares[0] and darker_than_plate(
+        frame, inverse_table, diameters[1][0] if diameters[1] else config.diameter_px
+    )
     return Polarity(dark, shares[0], shares[1], diameters[int(dark)])
+
+
+def darker_than_plate(frame: np.ndarray, table: np.ndarray, diameter_px: float) -> bool:
+    """Whether the middles (within R/2) of the disks of ``table`` are dark in ``frame`` and the plate beyond 1.1 R
+    of every disk bright: the median of each on its side of halfway between the frame's plate and sphere levels
+    (:func:`pipeline.detect.frame_ops.levels`). So are back-lit spheres; the inverse of a specular sphere's frame
+    shows the plate inside the spheres' dark rims as disks, and beyond them lie the spheres, dark rims and
+    highlights, whose median is not bright."""
+    if not len(table):
+        return False
+    middles = np.zeros(frame.shape, np.uint8)
+    beyond = np.ones(frame.shape, np.uint8)
+    shift = 4  # cv2.circle's fixed-point bits
+    for x, y in table[:, :2]:
+        centre = (round(x * 2**shift), round(y * 2**shift))
+        cv2.circle(middles, centre, round(0.25 * diameter_px * 2**shift), 1, thickness=-1, shift=shift)
+        cv2.circle(beyond, centre, round(0.55 * diameter_px * 2**shift), 0, thickness=-1, shift=shift)
+    if not middles.any() or not beyond.any():
+        return False
+    low, high = levels(np.asarray(frame))
+    half = 0.5 * (low + high)
+    return float(np.median(frame[middles > 0])) < half < float(np.median(frame[beyond > 0]))
 
 
 def decide_appearance(frame: np.ndarray, config: DetectConfig, dark: bool, diameter_px: float) -> Appearance:

@@ -295,8 +295,12 @@ def movie_series(run: RunFile) -> MovieSeries:
     Raises
     ------
     InputError
-        If the run has no measures or no φ.
+        If the run has no measures or no φ, or its detections are marked unusable
+        (:mod:`pipeline.detect.quality`).
     """
+    if run.attrs.get("quality_usable") is not None and not bool(run.attrs["quality_usable"]):
+        problems = run.attrs.get("quality_problems", "")
+        raise InputError(run.path, f"is marked unusable by detection ({problems}); leave it out of the curve")
     if not run.has_table("movie_metrics") or not run.has_table("frame_metrics"):
         raise InputError(run.path, "has no measures (run grainpipe metrics, or grainpipe run, first)")
     movie = run.table("movie_metrics").iloc[0]

@@ -115,14 +115,25 @@ def test_the_unexplained_light_tells_the_disk_look_from_the_specular_one_with_d_
     assert disk < 2.0 < DISK_MODEL_MAX_UNEXPLAINED < specular, (disk, guess, specular)
 
 
-@pytest.mark.parametrize("method", ["fast", "accurate"])
-def test_detect_notes_a_specular_movie_fitted_with_the_disk_model(specular_movie, tmp_path, capsys, method):
-    """Asked by name for a disk fit of specular spheres, ``grainpipe detect`` does it and names the method for their
-    look."""
+def test_detect_notes_a_specular_movie_fitted_with_the_disk_model(specular_movie, tmp_path, capsys):
+    """Asked by name for the fast disk fit of specular spheres, ``grainpipe detect`` does it and names the method for
+    their look."""
     _, specular = specular_movie
     out = tmp_path / "run.h5"
-    arguments = ["--frames", "0:1", "--method", method, "--diameter-px", "40.65"]
+    arguments = ["--frames", "0:1", "--method", "fast", "--diameter-px", "40.65"]
     assert main(["detect", str(specular), "-o", str(out), *arguments]) == 0
     notes = [line for line in capsys.readouterr().err.splitlines() if "may not be the bright disks" in line]
     assert len(notes) == 1 and "--method profile" in notes[0] and "bright" in notes[0]
-    assert open_run(out).attrs["detect_method"] == method
+    assert open_run(out).attrs["detect_method"] == "fast"
+
+
+def test_detect_refuses_a_named_method_that_finds_no_layer(specular_movie, tmp_path, capsys):
+    """The accurate fit of the whole frame finds no specular sphere at all: asked for by name, it says so in one
+    line and writes nothing."""
+    _, specular = specular_movie
+    out = tmp_path / "run.h5"
+    arguments = ["--frames", "0:1", "--method", "accurate", "--diameter-px", "40.65"]
+    assert main(["detect", str(specular), "-o", str(out), *arguments]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "no layer of spheres" in lines[0] and str(specular) in lines[0]
+    assert not out.exists()

@@ -179,6 +179,9 @@ def decide_polarity(frame: np.ndarray, config: DetectConfig) -> Polarity:
         inverse_table = table
     if len(problems) == 2:
         raise ValueError(problems[0])
+    if problems:  # D is estimated on one polarity only: the other shows nothing like spheres
+        dark = shares[1] > shares[0]
+        return Polarity(dark, shares[0], shares[1], diameters[int(dark)])
     dark = shares[1] > shares[0] and darker_than_plate(
         frame, inverse_table, diameters[1][0] if diameters[1] else config.diameter_px
     )

@@ -26,7 +26,9 @@ class DetectConfig:
     until no centre moves by more than ``tolerance_px``, or for at most ``iterations`` steps. With ``flat_field``,
     frames are divided by the illumination estimated from the first one
     (:func:`pipeline.detect.background.estimate_illumination`); with ``plate_map``, the fast method fits against the
-    plate's static texture estimated from the movie (:func:`pipeline.detect.background.estimate_plate`).
+    plate's static texture estimated from the movie (:func:`pipeline.detect.background.estimate_plate`). With
+    ``refuse_unusable``, a movie whose first frame shows no layer of spheres (:mod:`pipeline.detect.quality`) is
+    refused; without, it is detected and its run marked unusable.
     """
 
     method: Literal["fast", "accurate", "profile", "centroid", "radial-symmetry"]
@@ -45,6 +47,7 @@ class DetectConfig:
     iterations: int = bounded(ge=1, le=100)
     tolerance_px: float = bounded(gt=0, le=0.5)
     supersample: int = bounded(ge=1, le=16)
+    refuse_unusable: bool
 
     def problems(self):
         if 0 < self.diameter_px <= 4:

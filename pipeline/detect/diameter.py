@@ -28,7 +28,8 @@ def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: flo
     Raises
     ------
     ValueError
-        If the frame shows no sphere.
+        If the frame shows no sphere, or features too large for ten of them to fit in it
+        (:data:`pipeline.detect.quality.MIN_SPHERES_INSIDE`).
     """
     from scipy.optimize import minimize_scalar  # imported on use: it is slow to import and rarely needed
 
@@ -42,6 +43,11 @@ def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: flo
     if not len(peaks):
         raise ValueError("no sphere of more than 4 px is seen")
     guess = 2.0 * float(np.median(peaks))
+    if guess > min(image.shape) / 3.0:
+        raise ValueError(
+            f"its round features are {guess:.0f} px across, more than a third of the frame's shorter side, too few "
+            "to be a layer of spheres"
+        )
 
     best = minimize_scalar(
         lambda diameter: quick_misfit(image, config, diameter),

@@ -73,15 +73,19 @@ def method_for_look(frame: np.ndarray | None, config: DetectConfig) -> tuple[str
     return ("profile" if share < DISK_LOOK_MIN_BRIGHT else "fast"), share
 
 
-def look_note(frame: np.ndarray, locator: Locator | FlatFielded, config: DetectConfig) -> str | None:
+def look_note(
+    frame: np.ndarray, locator: Locator | FlatFielded, config: DetectConfig, unexplained: float | None = None
+) -> str | None:
     """What to say of the spheres (``may not be …``) when the first frame's spheres do not look like the bright
     disks in the focal plane that the fast and accurate methods fit: too few bright pixels within D/2 of the centres
     found (:func:`bright_share`), or too much light the model leaves unexplained (:func:`unexplained_ratio`; not
-    judged with ``fit_size``, whose model differs from the one measured). None when they do."""
+    judged with ``fit_size``, whose model differs from the one measured; given as ``unexplained`` where it is known
+    already). None when they do."""
     prepare, inner = (locator.flat, locator.locator) if isinstance(locator, FlatFielded) else (np.asarray, locator)
     image = prepare(frame)
     share = bright_share(image, inner.locate_array(image), config.diameter_px)
-    unexplained = float("nan") if config.fit_size else unexplained_ratio(frame, config)
+    if unexplained is None:
+        unexplained = float("nan") if config.fit_size else unexplained_ratio(frame, config)
     if not (share < DISK_LOOK_MIN_BRIGHT or unexplained > DISK_MODEL_MAX_UNEXPLAINED):
         return None
     seen = f"{share:.0%} of the disks found is bright (over 90 % for such disks)"

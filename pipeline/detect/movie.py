@@ -27,6 +27,7 @@ from pipeline.detect.edge_fit import FastLocator
 from pipeline.detect.locator import COLUMNS, Locator
 from pipeline.detect.look import look_note, method_for_look
 from pipeline.detect.methods import make_locator
+from pipeline.detect.quality import assess
 from pipeline.errors import InputError
 from pipeline.parallel import ordered_map
 from pipeline.readers import MappedMovie, MovieBroken, MovieReader, Selection, movie_of
@@ -40,7 +41,7 @@ PLATE_FRAMES = 100
 @dataclass(frozen=True)
 class Note:
     """A decision detection made, or something it saw, in words: ``topic`` is one of ``colour``, ``polarity``,
-    ``diameter``, ``method``, ``light``, ``plate`` and ``look``."""
+    ``diameter``, ``method``, ``light``, ``plate``, ``look`` and ``quality``."""
 
     topic: str
     text: str
@@ -200,16 +201,17 @@ def detect_movie(
 
     Examples
     --------
-    Two bright disks on a dark plate, D = 20 px:
+    Twelve bright disks on a dark plate, D = 20 px (a movie needs at least ten wholly inside its frame to be taken
+    for a layer of spheres, :mod:`pipeline.detect.quality`):
 
-    >>> yy, xx = np.mgrid[0:64, 0:96]
+    >>> yy, xx = np.mgrid[0:120, 0:160]
     >>> disk = lambda x, y: 1 / (1 + np.exp(2 * (np.hypot(xx - x, yy - y) - 10) / 1.5))
-    >>> frame = (20 + 200 * (disk(30.3, 32.0) + disk(65.0, 31.6))).astype(np.uint8)
-    >>> found = detect_movie(np.stack([frame, frame]), diameter_px=20.0, workers=1)
-    >>> found.method, found.table.frame.tolist()
-    ('fast', [0, 0, 1, 1])
+    >>> frame = (20 + 200 * sum(disk(25.3 + 36 * i, 24.6 + 35 * j) for i in range(4) for j in range(3)))
+    >>> found = detect_movie(np.stack([frame, frame]).astype(np.uint8), diameter_px=20.0, workers=1)
+    >>> found.method, found.table.frame.value_counts().sort_index().tolist(), found.attrs["quality_usable"]
+    ('fast', [12, 12], True)
     >>> found.table[["x", "y"]].round(1).values.tolist()[:2]
-    [[30.3, 32.0], [65.0, 31.6]]
+    [[25.3, 24.6], [61.3, 24.6]]
     """
     plan = plan_detection(
         movie, config, method=method, diameter_px=diameter_px, frames=frames, region=region, **settings
@@ -240,8 +242,9 @@ def plan_detection(
 ) -> DetectionPlan:
     """Open the movie and decide what its frames are fitted with (module docstring); the arguments are those of
     :func:`detect_movie`, ``source`` names the configuration in errors. ``look_check`` asks whether the spheres look
-    like the fits' bright disks (:func:`pipeline.detect.look.look_note`; a fit of the whole first frame, which
-    changes no decision: ``grainpipe detect --quiet`` leaves it out).
+    like the fits' bright disks (:func:`pipeline.detect.look.look_note`, which changes no decision:
+    ``grainpipe detect --quiet`` leaves it out). Whether the first frame shows a layer of spheres at all is always
+    judged (:mod:`pipeline.detect.quality`).
 
     Raises
     ------
@@ -307,8 +310,19 @@ def _decide(
             )
         )
     locator, light = _flat_fielded(reader, config, first, notes)
-    if look_check and config.method in ("fast", "accurate"):
-        seen = look_note(first, locator, config)
+    quality = assess(first, locator.locate_array(first), config, judge_model=not method_given)
+    if not quality.usable:
+        seen = " and ".join(quality.problems)
+        if config.refuse_unusable:
+            raise InputError(
+                reader.path,
+                f"frame {start}: no layer of spheres is seen: {seen}; give --diameter-px or --method, or "
+                "--set refuse_unusable=false to keep the detections, marked unusable, and look at them with "
+                "grainpipe annotate",
+            )
+        notes.append(Note("quality", f"frame {start} shows no layer of spheres: {seen}; the run is marked unusable"))
+    elif look_check and config.method in ("fast", "accurate"):
+        seen = look_note(first, locator, config, quality.unexplained)
         if seen is not None:
             notes.append(Note("look", f"the spheres of frame {start} {seen}"))
     plate = None
@@ -339,6 +353,7 @@ def _decide(
         "first_frame_index": int(start),
         "polarity": "dark" if appearance.dark else "bright",
         "plate_subtracted": bool(appearance.level is not None and not appearance.dark),
+        **quality.attrs(),
     }
     if selection.rows or selection.columns:
         columns = selection.columns or (0, width)
@@ -373,12 +388,15 @@ def _appearance(
     appearance = decide_appearance(frame, config, dark, estimate[0] if estimate else config.diameter_px)
     if appearance.dark:
         low, high = np.percentile(appearance.level, [1, 99])
-        why = (
-            f"{polarity.share_inverted:.0%} of the disks found in the inverted frame is bright, "
-            f"{polarity.share_as_is:.0%} as it is"
-            if config.polarity == "auto"
-            else "polarity = dark"
-        )
+        if config.polarity != "auto":
+            why = "polarity = dark"
+        elif polarity.share_as_is < 0:
+            why = "D can be estimated on the inverted frame only"
+        else:
+            why = (
+                f"{polarity.share_inverted:.0%} of the disks found in the inverted frame is bright, "
+                f"{polarity.share_as_is:.0%} as it is"
+            )
         notes.append(
             Note(
                 "polarity",

@@ -1,0 +1,84 @@
+"""Whether what detection found in a movie's first frame is a layer of spheres at all: the quality record a run
+file keeps for the stages after it, and the refusal that keeps a movie without spheres (noise, a uniform frame,
+bubbles, a laser spot) from ending in a confident table of garbage.
+
+A layer of spheres in the camera's window shows many spheres wholly inside the frame, each much smaller than the
+frame, and — for the fits of the ideal particle — leaves little light unexplained. The first frame, prepared as the
+method sees it, is judged on three figures:
+
+* ``spheres_inside``: spheres found with their centre at least D/2 inside the frame, at least
+  :data:`MIN_SPHERES_INSIDE` (the structure measures need neighbours);
+* ``coverage``: their projected area over the area their centres may take, (π D²/4) n / ((W − D)(H − D)), at most
+  :data:`MAX_COVERAGE` (projections of spheres in one layer overlap little);
+* ``unexplained``: :func:`pipeline.detect.look.unexplained_ratio` for the fast and accurate methods, at most
+  :data:`MAX_UNEXPLAINED` (1.0 for rendered bright disks, 4.7 back-lit, 5.8 moving out of the focal plane; a
+  specular sphere fitted as a disk gives about 60, the dust and bubble outlines of a real back-lit bubble movie
+  120); NaN for the other methods, which fit no model of the whole sphere.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from pipeline.detect.config import DetectConfig
+from pipeline.detect.look import unexplained_ratio
+
+MIN_SPHERES_INSIDE = 10
+MAX_COVERAGE = 1.0
+MAX_UNEXPLAINED = 50.0
+
+
+@dataclass(frozen=True)
+class Quality:
+    """The first frame's figures (module docstring) and what is wrong with them, in words (empty: usable)."""
+
+    spheres_inside: int
+    coverage: float
+    unexplained: float
+    problems: tuple[str, ...]
+
+    @property
+    def usable(self) -> bool:
+        return not self.problems
+
+    def attrs(self) -> dict[str, Any]:
+        """The run file's record of it (root attributes ``quality_*``)."""
+        return {
+            "quality_usable": self.usable,
+            "quality_spheres_inside": self.spheres_inside,
+            "quality_coverage": self.coverage,
+            "quality_unexplained": self.unexplained,
+            "quality_problems": "; ".join(self.problems),
+        }
+
+
+def assess(frame: np.ndarray, table: np.ndarray, config: DetectConfig, judge_model: bool = True) -> Quality:
+    """The quality of the detections ``table`` (rows of :data:`pipeline.detect.locator.COLUMNS`) of ``frame``, the
+    first frame as the method sees it, for D and the method of ``config``. Without ``judge_model`` (a method the
+    user named, kept whatever the spheres look like) the light left unexplained is recorded but not held against
+    the movie."""
+    height, width = frame.shape
+    diameter = config.diameter_px
+    x, y = table[:, 0], table[:, 1]
+    radius = 0.5 * diameter
+    inside = int(np.sum((x >= radius) & (x <= width - 1 - radius) & (y >= radius) & (y <= height - 1 - radius)))
+    room = (width - diameter) * (height - diameter)
+    coverage = inside * math.pi * diameter**2 / 4.0 / room if room > 0 else math.inf
+    unexplained = (
+        unexplained_ratio(frame, config) if config.method in ("fast", "accurate") and not config.fit_size else math.nan
+    )
+    problems = []
+    if inside < MIN_SPHERES_INSIDE:
+        problems.append(
+            f"{inside} sphere{'s' if inside != 1 else ''} of D = {diameter:.1f} px wholly inside the "
+            f"{width} × {height} px frame (a layer shows at least {MIN_SPHERES_INSIDE})"
+        )
+    if coverage > MAX_COVERAGE:
+        problems.append(f"the spheres found would cover {coverage:.1f} times the frame")
+    if judge_model and unexplained > MAX_UNEXPLAINED:
+        problems.append(f"the ideal-particle model leaves {unexplained:.0f} times the pixel noise unexplained (1-2)")
+    return Quality(inside, float(coverage), float(unexplained), tuple(problems))

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from pipeline.annotate import ANNOTATE
 from pipeline.command import Command, output_path, progress_of, say_notes, settings_of
 from pipeline.config import to_mapping, to_toml
 from pipeline.errors import InputError
@@ -391,4 +392,5 @@ COMMANDS = (
     Command("run", "detect, link and measure one movie into one run file", _add_run_arguments, _run_run),
     Command("info", "show what a run file holds: attributes, stages, tables", _add_info_arguments, _run_info, False),
     Command("export", "write one table of a run file to CSV or Parquet", _add_export_arguments, _run_export, False),
+    ANNOTATE,
 )

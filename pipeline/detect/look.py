@@ -100,4 +100,7 @@ def look_note(
                 ", for spheres moving out of the focal plane --method accurate (it finds the most of those partly"
                 " hidden) or --set fit_size=true"
             )
-    return f"may not be the bright disks in the focal plane that --method {config.method} fits: {seen}; {hints}"
+    return (
+        f"may not be the bright disks in the focal plane that --method {config.method} fits: {seen}; {hints} "
+        "(grainpipe annotate MOVIE RUN.h5 -o frame.png draws what was found)"
+    )

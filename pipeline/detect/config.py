@@ -21,7 +21,7 @@ class DetectConfig:
     ``separation_diameters`` and ``threshold``, the profile method ``edge_width_px`` too, to keep its fit 2w inside
     the outline). ``diameter_px`` and ``edge_width_px`` describe the ideal particle fitted, [1 − tanh((r − D/2)/w)]/2
     (``diameter_px`` 0: estimate D from the movie, :func:`pipeline.detect.diameter.estimated_diameter`). The fast
-    method takes ``fast_steps`` Gauss–Newton steps, the last on every ``fast_last_stride``-th row (its accuracy
+    method takes ``fast_steps`` Gauss–Newton steps, the last two on every ``fast_last_stride``-th row (its accuracy
     knob), fitting each sphere's apparent size too with ``fit_size`` (out-of-plane movies); the accurate one steps
     until no centre moves by more than ``tolerance_px``, or for at most ``iterations`` steps. With ``flat_field``,
     frames are divided by the illumination estimated from the first one

@@ -32,8 +32,12 @@ pixels instead of the whole frame, and all the work is in compiled loops over th
    they stand, those that stepped already in this sweep at their new ones (Gauss–Seidel), then solves the normal
    equations of its centre, its peak A and its local plate level B (which absorbs slow illumination gradients) —
    and, with ``fit_size``, of its apparent radius, about which its annulus is then taken. Steps are clipped to 1 px;
-   all but the last use about :data:`COARSE_ROWS` rows, and the last every ``fast_last_stride``-th (the accuracy knob)
-   and narrows the annulus to :data:`FINE_HALF_WIDTH_PX` about a centre that is already close. A fit that failed
+   all but the last two use about :data:`COARSE_ROWS` rows, and the last two every ``fast_last_stride``-th (the
+   accuracy knob; two, because a single step from the centre that a subset of rows gave keeps that subset's
+   preference for one axis: the detections of a transposed frame were not the transposed detections), and the last
+   narrows the annulus to :data:`FINE_HALF_WIDTH_PX` about a centre that is already close. A cap, a sphere whose
+   centre lies beyond the frame's edge, shows too little of itself to tell its peak and plate level from its
+   centre: it takes those of the nearest sphere wholly inside and fits its centre alone. A fit that failed
    from its chord start (in a cluster of overlapping projections a chord may cross other spheres' edges)
    starts again from its candidate.
 4. **Hidden spheres.** A sphere whose projection overlaps another's beyond what the candidates separate leaves light
@@ -114,10 +118,14 @@ contrast: a fit that settles in a gap between spheres can match their edges, not
 HELD_STEPS = 4
 """Further Gauss–Newton steps for the spheres whose start went back to its candidate (:func:`keep_apart`)."""
 
+CAP_LEVELS_REACH_DIAMETERS = 2.0
+"""A cap takes the peak and plate of the nearest sphere wholly inside the frame within this many D (none: it fits
+its own)."""
+
 COARSE_ROWS = 6
-"""Every Gauss–Newton step but the last uses about this many rows of the annulus, evenly spaced (every eighth for
-D = 40.65 px, every third for 14 px): it need only bring the centre, peak and plate level close for the last step,
-which sets the accuracy (the bench report's fast-method rows show what each choice costs)."""
+"""Every Gauss–Newton step but the last two uses about this many rows of the annulus, evenly spaced (every eighth
+for D = 40.65 px, every third for 14 px): it need only bring the centre, peak and plate level close for the last
+steps, which set the accuracy (the bench report's fast-method rows show what each choice costs)."""
 
 
 @numba.njit(nogil=True, cache=True, fastmath=True)
@@ -386,10 +394,22 @@ def fit_edges(image, model, fits, steps, active):  # pragma: no cover - compiled
     step = np.zeros(unknowns)
     column = np.zeros(unknowns)
     moved = np.full(count, np.inf)  # each centre's last step, px
+    normal_cap = np.zeros((3, 3))
+    rhs_cap = np.zeros(3)
+    lower_cap = np.zeros((3, 3))
+    step_cap = np.zeros(3)
+    column_cap = np.zeros(3)
+    cap_unknowns = np.array([0, 1, 4])  # x, y and (with fit_size) the size
     coarse = max(1, round(2.0 * (radius + FIT_HALF_WIDTH_PX) / COARSE_ROWS))
+    height, width = image.shape
     for step_index in range(steps):
-        # All steps but the last use about COARSE_ROWS rows: they need only bring the centres close.
-        stride = coarse if step_index < steps - 1 else last_stride
+        # All steps but the last two use about COARSE_ROWS rows: they need only bring the centres close.
+        stride = coarse if step_index < steps - 2 else last_stride
+        # A cap (a sphere whose centre lies beyond the frame's edge) shows too little of itself to tell its peak and
+        # plate from its position: they are held at those of the nearest sphere wholly inside (the light may vary
+        # over the frame).
+        whole = (xs >= radius) & (xs <= width - 1 - radius) & (ys >= radius) & (ys <= height - 1 - radius)
+        whole &= np.isfinite(peaks_) & np.isfinite(plates)
         largest = radius / math.sqrt(sizes.min())  # the largest apparent radius
         starts, near = neighbours(xs, ys, 2.0 * largest + FIT_HALF_WIDTH_PX + TRANSMITTANCE_REACH_PX[1])
         if fit_size:
@@ -419,6 +439,18 @@ def fit_edges(image, model, fits, steps, active):  # pragma: no cover - compiled
             if pixels <= MIN_ANNULUS_PIXELS:
                 ep[m] = np.inf
                 continue
+            cap = cx < 0.0 or cx > width - 1 or cy < 0.0 or cy > height - 1
+            if cap:
+                nearest, closest = -1, CAP_LEVELS_REACH_DIAMETERS * 2.0 * radius
+                for n in range(count):
+                    if whole[n]:
+                        distance = math.hypot(xs[n] - cx, ys[n] - cy)
+                        if distance < closest:
+                            nearest, closest = n, distance
+                cap = nearest >= 0
+                if cap:
+                    peaks_[m] = peaks_[nearest]
+                    plates[m] = plates[nearest]
             peak = peaks_[m]
             plate = plates[m]
             _normal_equations(
@@ -447,7 +479,21 @@ def fit_edges(image, model, fits, steps, active):  # pragma: no cover - compiled
                         normal[i, j] = normal[j, i] = sums[k]
                     k += 1
             rhs[:] = sums[15 : 15 + unknowns]
-            ok, inverse_xx, inverse_yy = _solve(normal, rhs, lower, step, column)
+            if cap:  # the centre alone (and the size): rows and columns of A and B taken out
+                kept = cap_unknowns
+                n = 3 if fit_size else 2
+                for i in range(n):
+                    rhs_cap[i] = rhs[kept[i]]
+                    for j in range(n):
+                        normal_cap[i, j] = normal[kept[i], kept[j]]
+                ok, inverse_xx, inverse_yy = _solve(
+                    normal_cap[:n, :n], rhs_cap[:n], lower_cap[:n, :n], step_cap[:n], column_cap[:n]
+                )
+                step[:] = 0.0
+                for i in range(n):
+                    step[kept[i]] = step_cap[i]
+            else:
+                ok, inverse_xx, inverse_yy = _solve(normal, rhs, lower, step, column)
             ok = ok and np.all(np.isfinite(step)) and math.isfinite(inverse_xx + inverse_yy)
             if not ok:
                 ep[m] = np.inf

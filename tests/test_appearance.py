@@ -8,6 +8,7 @@ import shutil
 import cv2
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 import pipeline
 from pipeline.detect.appearance import Appearance, darker_than_plate, inverted
@@ -95,3 +96,21 @@ def test_twelve_bit_data_in_the_high_bits_is_detected_as_in_the_low_bits(movie):
     inside = ((x >= 20) & (x <= 491) & (y >= 20) & (y <= 491)).to_numpy()
     difference = np.abs(low.table[["x", "y"]].to_numpy() - high.table[["x", "y"]].to_numpy())
     assert difference[inside].max() < 1e-3 and difference.max() < 5e-3
+
+
+def test_a_plate_that_brightens_apart_from_the_spheres_is_subtracted(movie):
+    """Bright spheres on a plate whose level rises by 60 DN across the frame while their own light stays even (a
+    plate lit apart from them): the plate is subtracted, and the spheres are found where they are on the even plate."""
+    with pipeline.open_movie(movie[1]) as reader:
+        frames = np.stack([frame for _, frame in reader.read(0, 2)])
+    ramp = np.linspace(0.0, 60.0, frames.shape[2])[None, None, :]
+    lifted = np.clip(frames + ramp, 0, 255).astype(np.uint8)
+    even = pipeline.detect_movie(frames, diameter_px=40.6528, workers=1)
+    uneven = pipeline.detect_movie(lifted, diameter_px=40.6528, workers=1)
+    assert uneven.attrs["plate_subtracted"] and not even.attrs["plate_subtracted"]
+    assert "plate" in [note.topic for note in uneven.notes]
+    distance, _ = cKDTree(uneven.table[["x", "y"]].to_numpy()).query(even.table[["x", "y"]].to_numpy())
+    x, y = even.table.x.to_numpy(), even.table.y.to_numpy()
+    inside = (x >= 20) & (x <= 491) & (y >= 20) & (y <= 491)
+    # Left in, the ramp moved the centres by 0.055 px (median) and up to 0.21 px.
+    assert np.median(distance[inside]) < 0.01 and np.all(distance[inside] < 0.03)

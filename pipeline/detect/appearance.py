@@ -4,18 +4,21 @@ a dark, even plate before any method sees it.
 The fits describe bright spheres on a darker plate (a lit steel sphere against the plate it stands on). Most
 quasi-2D cells are filmed back-lit instead: a shadowgraph, where opaque spheres are dark disks on the bright light
 that the bare plate lets through. Such a frame is I = L(x)·T(x), the back-light L times the transmission T (1 through
-the plate, nearly 0 through a sphere), so it is prepared as ``top`` − I · median(L)/L: divided by the back-light and
-inverted, the frame an inverted camera would give under even light (``top`` the pixel type's full scale).
+the plate, nearly 0 through a sphere), so it is prepared as ``top`` − I / L, L relative (mean 1): divided by the
+back-light and inverted, the frame an inverted camera would give under even light (``top`` the pixel type's full
+scale). L is the polynomial that the signals of the spheres found in the inverted frame follow
+(:func:`pipeline.detect.background.signal_illumination`: each is the light behind the sphere times its opacity), or
+even where they show none. (A grey closing of the frame, smoothed, follows the packing on the scale of D; divided by
+it, the fits of a render were at 2.1 times the CRLB where plain inversion gave 1.35.)
 
 A front-lit plate may also vary additively (a plate lit apart from the spheres, or glowing): where its level P(x)
 changes across the frame by more than :data:`PLATE_UNEVEN` of the spheres' contrast while the spheres' signals stay
 even (a light that falls on both moves both, and the flat field of :mod:`pipeline.detect.background` divides it
 out), the frame is prepared as I − P + median(P).
 
-L and P come from the first frame: a grey closing (L) or opening (P) with a disk of :data:`MORPHOLOGY_DIAMETERS` D,
-which no sphere's image fits inside, so that it takes every pixel to the level of the plate nearby, then a smooth
-polynomial fitted to it (R. C. Gonzalez & R. E. Woods, *Digital Image Processing*, 4th ed.,
-§9.6, the morphological top-hat; the closing of a dark-object image for its background).
+P comes from the first frame: a grey opening with a disk of :data:`MORPHOLOGY_DIAMETERS` D, which no sphere's image
+fits inside, so that it takes every pixel to the level of the plate nearby, then a smooth polynomial fitted to it
+(R. C. Gonzalez & R. E. Woods, *Digital Image Processing*, 4th ed., §9.6, the morphological top-hat).
 
 Which way the contrast runs, when the configuration leaves it to the movie (``polarity = "auto"``): the first frame
 and its inverse are each detected with the fast method, and the spheres are taken to be dark when the disks found in
@@ -41,10 +44,10 @@ from pipeline.detect.frame_ops import levels
 from pipeline.detect.look import bright_share
 
 MORPHOLOGY_DIAMETERS = 1.25
-"""The closing's (opening's) disk, in D: wider than any sphere's image, so that it reaches the plate beside each."""
-LEVEL_DEGREE = 2
-"""Degree of the polynomial in x and y fitted to the closed (opened) frame: a vignetted back-light with a gradient
-is a cubic, and one degree more follows a lamp's fall-off."""
+"""The opening's disk, in D: wider than any sphere's image, so that it reaches the plate beside each."""
+LEVEL_DEGREE = 3
+"""Degree of the polynomial in x and y fitted to the opened frame: a gradient times a quadratic fall-off, as the
+illumination's (:data:`pipeline.detect.background.ILLUMINATION_DEGREE`)."""
 PLATE_UNEVEN = 0.1
 """A front-lit plate whose level's 1st–99th percentile range exceeds this fraction of the spheres' contrast, under
 spheres whose signals are even, is subtracted."""
@@ -105,17 +108,17 @@ def inverted(frame: np.ndarray) -> np.ndarray:
     return (top - frame).astype(frame.dtype) if frame.dtype.kind in "ui" else (top - frame).astype(np.float32)
 
 
-def plate_level(frame: np.ndarray, diameter_px: float, dark: bool) -> np.ndarray:
-    """The smooth level of the plate beside the spheres (float32, px by px): the grey closing (``dark``: spheres
-    darker than the plate) or opening of the frame with a disk of :data:`MORPHOLOGY_DIAMETERS` D, then a polynomial
-    of degree :data:`LEVEL_DEGREE` in x and y fitted to it by least squares. The polynomial, not a local smoothing:
-    the closing still follows the packing on the scale of D, and a map that varies across one sphere by a
-    thousandth of its level moves the fitted centre by more than the CRLB."""
+def plate_level(frame: np.ndarray, diameter_px: float) -> np.ndarray:
+    """The smooth level of the plate beside bright spheres (float32, px by px): the grey opening of the frame with a
+    disk of :data:`MORPHOLOGY_DIAMETERS` D, then a polynomial of degree :data:`LEVEL_DEGREE` in x and y fitted to it
+    by least squares. The polynomial, not a local smoothing: the opening still follows the packing on the scale of
+    D, and a map that varies across one sphere by a thousandth of its level moves the fitted centre by more than
+    the CRLB."""
     size = 2 * int(np.ceil(0.5 * MORPHOLOGY_DIAMETERS * diameter_px)) + 1
     disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
     image = np.asarray(frame, dtype=np.float32)
     image = cv2.GaussianBlur(image, (0, 0), 1.0)  # the extreme of raw pixels would follow the noise's tail
-    level = cv2.morphologyEx(image, cv2.MORPH_CLOSE if dark else cv2.MORPH_OPEN, disk, borderType=cv2.BORDER_REFLECT)
+    level = cv2.morphologyEx(image, cv2.MORPH_OPEN, disk, borderType=cv2.BORDER_REFLECT)
     height, width = level.shape
     step = max(1, int(diameter_px // 4))
     rows, columns = np.arange(0, height, step), np.arange(0, width, step)
@@ -221,7 +224,7 @@ def decide_appearance(frame: np.ndarray, config: DetectConfig, dark: bool, diame
         located = FastLocator(dataclasses.replace(config, method="fast", diameter_px=diameter_px)).locate_array(image)
         light = signal_illumination(located, frame.shape, 0.5 * diameter_px)
         return Appearance(True, np.ones(frame.shape, np.float32) if light is None else light, top)
-    plate = plate_level(frame, diameter_px, dark=False)
+    plate = plate_level(frame, diameter_px)
     low, high = levels(np.asarray(frame))
     spread = np.subtract(*np.percentile(plate, [99, 1]))
     if not (high > low and spread > PLATE_UNEVEN * (high - low)):

@@ -502,7 +502,7 @@ class MappedMovie(MovieReader):
         self.inner = reader
         self.selection = reader.selection
         self.attrs = reader.attrs
-        self._prepare = prepare
+        self.prepare = prepare
 
     def select(self, selection: Selection) -> MovieReader:
         self.selection = self.inner.select(selection).selection
@@ -510,7 +510,7 @@ class MappedMovie(MovieReader):
 
     def read(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
         for index, frame in self.inner.read(start, stop):
-            yield index, self._prepare(frame)
+            yield index, self.prepare(frame)
 
     def _frames(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
         return self.inner._frames(start, stop)

@@ -49,13 +49,13 @@ import pandas as pd
 
 from pipeline.command import Command
 from pipeline.config import build, defaults_folder, read_toml
-from pipeline.detect import DetectConfig, make_locator, method_for_look
+from pipeline.detect import DetectConfig, make_locator, plan_detection
 from pipeline.errors import InputError
 from pipeline.link import LinkConfig, Linking, Tracker, frames_of
 from pipeline.metrics import MetricsConfig, Window, measure, voronoi_cells
 from pipeline.parallel import default_workers, ordered_map
 from pipeline.particle_model import build_templates, draw_sphere
-from pipeline.readers import Selection, open_movie
+from pipeline.readers import MappedMovie, Selection, open_movie
 from synthetic.movie import MovieWriter
 from synthetic.render import Camera, look_for, render_movie
 from synthetic.scene import Scene, load_scene
@@ -506,6 +506,19 @@ WIDE_VIEW = (
 """A 1024² view of a larger cell holding about 5000 spheres of 14 px: the second table of ``bench detect``."""
 
 
+def camera_overrides(scene_name: str) -> tuple[str, ...]:
+    """The ``optics`` and ``effects`` of a shipped scene (its own and those it extends), as overrides for another
+    scene (``backlit``: the
+    back-lit look on the paper window)."""
+    data = read_toml(SCENES / f"{scene_name}.toml")
+    overrides = []
+    for section in ("optics", "effects"):
+        for key, value in data.get(section, {}).items():
+            shown = str(value).lower() if isinstance(value, bool) else repr(value)
+            overrides.append(f"{section}.{key}={shown}")
+    return tuple(overrides)
+
+
 def bench_movie(scene_overrides: Sequence[str], frames: int, folder: Path) -> tuple[Scene, Any, Path]:
     """Simulate and render a raw AVI of ``frames`` frames; returns the scene, the truth with CRLB, the movie's path."""
     scene = load_scene(SCENES / "paper.toml", overrides=[*QUICK_RUN, *scene_overrides, f"run.frames={frames}"])
@@ -541,33 +554,44 @@ def _detect_methods(path: Path, diameter: float, length: int, defaults: dict, tr
     frames the slow ones are timed on. grainpipe's run as ``grainpipe detect`` does, on one thread per core (and the
     default on one thread, for the ratio per core); trackpy on one, as its users run ``trackpy.locate``."""
     cores = default_workers()
-    with open_movie(path, Selection(stop=1)) as movie:
-        first = movie.first_frame()
+    # The default as grainpipe detect decides it on the first frame: polarity, method, light and plate. Every
+    # method is given the frames as detection prepares them (a back-lit movie inverted and divided by its light).
+    plan = plan_detection(path, diameter_px=diameter, look_check=False)
+    plan.movie.close()
+    chosen = plan.config.method
+    prepare = plan.movie.prepare if isinstance(plan.movie, MappedMovie) else np.asarray
+    first = prepare(plan.first_frame)
+
+    def default(frame: np.ndarray) -> np.ndarray:
+        return plan.locator.locate_array(prepare(frame))
 
     def locator(method: str, **changes: Any) -> Any:
         config = {**defaults, "diameter_px": diameter, "method": method, **changes}
-        return make_locator(build(DetectConfig, config, source="detect.toml"), first).locate_array
+        fitted = make_locator(build(DetectConfig, config, source="detect.toml"), first).locate_array
+        return lambda frame: fitted(prepare(frame))
 
-    # The fast default's method for this look, as grainpipe detect picks it on the first frame.
-    chosen, _ = method_for_look(first, build(DetectConfig, {**defaults, "diameter_px": diameter}, "detect.toml"))
     size = int(np.ceil(diameter)) | 1
     few = max(2, length // 8)
     methods = {
-        f"grainpipe default ({chosen}), {cores} threads": (locator(chosen), cores, length),
-        f"grainpipe {chosen}, 1 thread": (locator(chosen), 1, length),
+        f"grainpipe default ({chosen}), {cores} threads": (default, cores, length),
+        f"grainpipe default ({chosen}), 1 thread": (default, 1, length),
     }
     if chosen != "fast":
         methods[f"grainpipe fast (disk fit), {cores} threads"] = (locator("fast"), cores, length)
     else:
         # What the last step's every row costs: the same fit on every second row of it.
-        methods[f"grainpipe fast, last step on every 2nd row, {cores} threads"] = (
+        methods[f"grainpipe fast, last steps on every 2nd row, {cores} threads"] = (
             locator("fast", fast_last_stride=2),
             cores,
             length,
         )
 
+    dark = plan.attrs["polarity"] == "dark"
+
     def tracked(frame: np.ndarray) -> np.ndarray:
-        return trackpy.locate(frame, size, separation=int(0.8 * size), preprocess=True)[["x", "y"]].to_numpy()
+        # Dark spheres as trackpy's users find them: invert=True.
+        found = trackpy.locate(frame, size, separation=int(0.8 * size), preprocess=True, invert=dark)
+        return found[["x", "y"]].to_numpy()
 
     methods |= {
         f"grainpipe accurate, {cores} threads": (locator("accurate"), cores, few),
@@ -587,9 +611,12 @@ def bench_detect(repeats: int, frames: int) -> str:
     threads weigh on the rate as they do on a recording, not as on a tenth of a second), the wide view's a tenth of
     them (at least 2). The accurate, centroid and radial-symmetry methods and trackpy are timed on an eighth of a
     movie's frames (at least 2): they are tens of times slower, and their rate is per frame. The
-    paper window is measured with the default (disk) look and with the specular look, for which the fast default
-    becomes the profile method (:func:`pipeline.detect.method_for_look`). Where the default is the fast method, it is
-    timed with its last step on every second row too (``fast_last_stride``: what that step's every row costs).
+    paper window is measured with the default (disk) look, with the specular look, for which the fast default
+    becomes the profile method (:func:`pipeline.detect.method_for_look`), and back-lit (``configs/scenes/backlit.toml``:
+    dark spheres on a vignetted back-light, inverted and divided by it). The default is what ``grainpipe detect``
+    decides on the movie's first frame (:func:`pipeline.detect.plan_detection`: polarity, method, light, plate),
+    timed on the frames as it prepares them. Where the default is the fast method, it is timed with its last steps
+    on every second row too (``fast_last_stride``: what their every row costs).
     """
     try:
         import trackpy
@@ -602,6 +629,7 @@ def bench_detect(repeats: int, frames: int) -> str:
         movies = (
             ("paper window, φ = 0.72", ("particles.phi=0.72",)),
             ("paper window, φ = 0.72, specular look", ("particles.phi=0.72", "camera.look=specular")),
+            ("paper window, φ = 0.72, back-lit", ("particles.phi=0.72", *camera_overrides("backlit"))),
             ("wide view", WIDE_VIEW),
         )
         for label, overrides in movies:

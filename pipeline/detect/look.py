@@ -48,6 +48,14 @@ def bright_share(frame: np.ndarray, table: np.ndarray, diameter_px: float) -> fl
     return float(np.mean(frame[inside] > 0.5 * (low + high)))
 
 
+def pixel_noise(frame: np.ndarray) -> float:
+    """The frame's pixel noise σ (its levels' units), from the median absolute deviation of the differences of
+    neighbouring pixels along rows, σ² = (1.4826 MAD)² / 2 (the spheres' edges are too few to move it)."""
+    steps = np.diff(np.asarray(frame, dtype=np.float32), axis=1)
+    mad = float(np.median(np.abs(steps - np.median(steps))))
+    return ROBUST_SIGMA * mad / math.sqrt(2.0)
+
+
 def unexplained_ratio(frame: np.ndarray, config: DetectConfig) -> float:
     """The ideal-particle fit's mean squared residual over one frame
     (:meth:`pipeline.detect.joint_fit.JointFitLocator.misfit`, spheres of ``config.diameter_px``) over the frame's
@@ -55,9 +63,7 @@ def unexplained_ratio(frame: np.ndarray, config: DetectConfig) -> float:
     rows (σ² = (1.4826 MAD)² / 2; the spheres' edges are too few to move it). About 1 where the model describes the
     frame; NaN for a frame without noise to compare with."""
     image = np.ascontiguousarray(frame, dtype=np.float32)
-    steps = np.diff(image, axis=1)
-    mad = float(np.median(np.abs(steps - np.median(steps))))
-    noise = (ROBUST_SIGMA * mad) ** 2 / 2.0
+    noise = pixel_noise(image) ** 2
     if not noise > 0:
         return float("nan")
     return quick_misfit(image, config, config.diameter_px) / noise

@@ -10,6 +10,11 @@ method sees it, is judged on three figures:
   :data:`MIN_SPHERES_INSIDE` (the structure measures need neighbours);
 * ``coverage``: their projected area over the area their centres may take, (π D²/4) n / ((W − D)(H − D)), at most
   :data:`MAX_COVERAGE` (projections of spheres in one layer overlap little);
+* ``contrast``: the median over those spheres of how far their middles (within R/2) stand out of the plate, in
+  units of the noise of that mean, (mean − plate) √n / σ, n the pixels averaged, σ the pixel noise
+  (:func:`pipeline.detect.look.pixel_noise`) and the plate the frame's 5th percentile: at least
+  :data:`MIN_CONTRAST` (the paper's camera gives several hundred; maxima of pure noise taken for spheres of a few
+  px give about 4);
 * ``unexplained``: :func:`pipeline.detect.look.unexplained_ratio` for the fast and accurate methods, at most
   :data:`MAX_UNEXPLAINED` (1.0 for rendered bright disks, 4.7 back-lit, 5.8 moving out of the focal plane; a
   specular sphere fitted as a disk gives about 60, the dust and bubble outlines of a real back-lit bubble movie
@@ -25,9 +30,11 @@ from typing import Any
 import numpy as np
 
 from pipeline.detect.config import DetectConfig
-from pipeline.detect.look import unexplained_ratio
+from pipeline.detect.frame_ops import disc_mean
+from pipeline.detect.look import pixel_noise, unexplained_ratio
 
 MIN_SPHERES_INSIDE = 10
+MIN_CONTRAST = 10.0
 MAX_COVERAGE = 1.0
 MAX_UNEXPLAINED = 50.0
 
@@ -38,6 +45,7 @@ class Quality:
 
     spheres_inside: int
     coverage: float
+    contrast: float
     unexplained: float
     problems: tuple[str, ...]
 
@@ -51,6 +59,7 @@ class Quality:
             "quality_usable": self.usable,
             "quality_spheres_inside": self.spheres_inside,
             "quality_coverage": self.coverage,
+            "quality_contrast": self.contrast,
             "quality_unexplained": self.unexplained,
             "quality_problems": "; ".join(self.problems),
         }
@@ -65,7 +74,9 @@ def assess(frame: np.ndarray, table: np.ndarray, config: DetectConfig, judge_mod
     diameter = config.diameter_px
     x, y = table[:, 0], table[:, 1]
     radius = 0.5 * diameter
-    inside = int(np.sum((x >= radius) & (x <= width - 1 - radius) & (y >= radius) & (y <= height - 1 - radius)))
+    whole = (x >= radius) & (x <= width - 1 - radius) & (y >= radius) & (y <= height - 1 - radius)
+    inside = int(np.sum(whole))
+    contrast = _contrast(np.asarray(frame, dtype=np.float64), x[whole], y[whole], 0.5 * radius)
     room = (width - diameter) * (height - diameter)
     coverage = inside * math.pi * diameter**2 / 4.0 / room if room > 0 else math.inf
     unexplained = (
@@ -77,8 +88,25 @@ def assess(frame: np.ndarray, table: np.ndarray, config: DetectConfig, judge_mod
             f"{inside} sphere{'s' if inside != 1 else ''} of D = {diameter:.1f} px wholly inside the "
             f"{width} × {height} px frame (a layer shows at least {MIN_SPHERES_INSIDE})"
         )
+    if inside and contrast < MIN_CONTRAST:
+        problems.append(
+            f"the spheres found stand out of the noise by {contrast:.1f} standard errors (a layer's by tens or more)"
+        )
     if coverage > MAX_COVERAGE:
         problems.append(f"the spheres found would cover {coverage:.1f} times the frame")
     if judge_model and unexplained > MAX_UNEXPLAINED:
         problems.append(f"the ideal-particle model leaves {unexplained:.0f} times the pixel noise unexplained (1-2)")
-    return Quality(inside, float(coverage), float(unexplained), tuple(problems))
+    return Quality(inside, float(coverage), float(contrast), float(unexplained), tuple(problems))
+
+
+def _contrast(image: np.ndarray, xs: np.ndarray, ys: np.ndarray, reach: float) -> float:
+    """The median (mean within ``reach`` − plate) √n / σ over the centres given (module docstring); NaN for none."""
+    if not len(xs):
+        return math.nan
+    noise = pixel_noise(image)
+    plate = float(np.percentile(image, 5))
+    pixels = max(1, int(np.sum(np.hypot(*np.mgrid[-reach : reach + 1, -reach : reach + 1]) <= reach)))
+    middles = np.array([disc_mean(image, x, y, reach) for x, y in zip(xs, ys, strict=True)])
+    if not noise > 0:
+        return math.inf
+    return float(np.median((middles - plate) * math.sqrt(pixels) / noise))

@@ -124,11 +124,14 @@ def neighbours(xs, ys, reach):  # pragma: no cover - compiled
     return starts, found
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True)
+@numba.njit(nogil=True, cache=True)
 def moments(image, xs, ys, plates, radius):  # pragma: no cover - compiled
     """Radius of gyration and eccentricity of the plate-subtracted brightness (clipped at 0) within ``radius``,
     from every other row and column: descriptive columns, which a quarter of the pixels gives closely enough for a
-    disk of tens of pixels. Each row is taken between its ends on the circle, so that no pixel is tested."""
+    disk of tens of pixels. Each row is taken between its ends on the circle, so that no pixel is tested.
+
+    Without fastmath: a vectorized sum's order follows the frame buffer's alignment, and the eccentricity, a
+    difference of two such sums, then differed by an ulp between processes (a Dask worker and the client)."""
     height, width = image.shape
     count = xs.shape[0]
     size = np.full(count, np.nan)

@@ -22,3 +22,7 @@ class InputError(Exception):
         self.source = os.fspath(source)
         self.problem = problem
         super().__init__(f"{self.source}: {problem}")
+
+    def __reduce__(self):
+        # Rebuilt from its two parts when it crosses processes (a Dask worker's refusal reaches the client).
+        return (type(self), (self.source, self.problem))

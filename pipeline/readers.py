@@ -48,7 +48,11 @@ class MovieBroken(InputError):
 
     def __init__(self, source: str | os.PathLike[str], frame: int, problem: str) -> None:
         self.frame = frame
+        self.reason = problem
         super().__init__(source, f"{problem} at frame {frame}")
+
+    def __reduce__(self):
+        return (type(self), (self.source, self.frame, self.reason))
 
 
 @dataclass(frozen=True)

@@ -208,10 +208,11 @@ def complete(path: Path, task: MovieTask) -> bool:
 
 def run_sweep(
     tasks: list[MovieTask], folder: Path, workers: int | None, scheduler: str | None, resume: bool, say=print
-) -> list[Path]:
+) -> tuple[list[Path], list[InputError]]:
     """Every task not already complete (with ``resume``) on Dask — in this process (``workers`` 0), a LocalCluster
-    of ``workers`` processes (default one per core, at most one per movie), or the cluster at ``scheduler`` — and
-    the run files of all of them, in φ order."""
+    of ``workers`` processes (default one per core, at most one per movie), or the cluster at ``scheduler``. Returns
+    the run files of those that are complete, in φ order, and the refusals of the others: a movie whose input is bad
+    (one that shows no layer of spheres, :mod:`pipeline.detect.quality`) does not stop the rest."""
     pending = [task for task in tasks if not (resume and complete(folder / "runs" / f"{task.key}.h5", task))]
     if resume and len(pending) < len(tasks):
         say(f"resume: {len(tasks) - len(pending)} of {len(tasks)} movies are complete; running {len(pending)}")
@@ -221,12 +222,29 @@ def run_sweep(
     def stage_started(key: str, stage: str) -> None:
         say(f"{key}: {stage} ({done[0]}/{len(pending)} movies done)")
 
+    refused: dict[str, InputError] = {}
+
+    def finished(key: str, error: InputError | None) -> None:
+        done[0] += 1
+        if error is None:
+            say(f"{key}: done ({done[0]}/{len(pending)} movies done)")
+        else:
+            refused[key] = error
+            say(f"{key}: refused ({done[0]}/{len(pending)} movies done): {error}")
+
+    def complete_runs() -> tuple[list[Path], list[InputError]]:
+        runs = [folder / "runs" / f"{task.key}.h5" for task in tasks if task.key not in refused]
+        return runs, [refused[task.key] for task in tasks if task.key in refused]
+
     if workers == 0 or not pending:
         for task in pending:
-            run_task(task, str(folder), cores, stage_started)
-            done[0] += 1
-            say(f"{task.key}: done ({done[0]}/{len(pending)} movies done)")
-        return [folder / "runs" / f"{task.key}.h5" for task in tasks]
+            try:
+                run_task(task, str(folder), cores, stage_started)
+            except InputError as error:
+                finished(task.key, error)
+            else:
+                finished(task.key, None)
+        return complete_runs()
     from dask.distributed import Client, LocalCluster, as_completed
 
     processes = workers or max(1, min(cores, len(pending)))
@@ -245,16 +263,19 @@ def run_sweep(
             for task in pending
         ]
         for future in as_completed(futures):
-            future.result()
-            done[0] += 1
-            say(f"{future.key}: done ({done[0]}/{len(pending)} movies done)")
+            try:
+                future.result()
+            except InputError as error:
+                finished(future.key, error)
+            else:
+                finished(future.key, None)
         client.unsubscribe_topic(PROGRESS_TOPIC)
     if cluster is not None:
         cluster.close()
     # A task whose worker was killed leaves its unfinished file beside the name it was to take; every task is done.
     for leftover in [*folder.glob("runs/.*.tmp"), *folder.glob("truth/.*.tmp")]:
         leftover.unlink(missing_ok=True)
-    return [folder / "runs" / f"{task.key}.h5" for task in tasks]
+    return complete_runs()
 
 
 def _add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
@@ -294,7 +315,9 @@ def _run_sweep(args: argparse.Namespace) -> int:
     if not os.access(folder, os.W_OK):
         raise InputError(folder, "cannot be written")
     say = (lambda text: None) if args.quiet else print
-    runs = run_sweep(tasks, folder, args.workers, args.scheduler, args.resume, say)
+    runs, refused = run_sweep(tasks, folder, args.workers, args.scheduler, args.resume, say)
+    if refused and len(runs) < 2:
+        raise refused[0]
     curve, points = write_curve(runs, folder / "results", args.replicates)
     truths = [folder / "truth" / run.name for run in runs]
     if all(truth.is_file() for truth in truths):
@@ -302,6 +325,13 @@ def _run_sweep(args: argparse.Namespace) -> int:
     say(f"φ-curve of {len(curve)} movies in {folder / 'results'}")
     for row in points.itertuples():
         say(f"  {row.point}: {row.phi:.3f} [{row.low:.3f}, {row.high:.3f}] (paper {row.paper})")
+    if refused:
+        others = f" and {len(refused) - 1} more movies" if len(refused) > 1 else ""
+        raise InputError(
+            refused[0].source,
+            f"{refused[0].problem} — left out of the curve{others}; the curve of the other {len(runs)} is in "
+            f"{folder / 'results'}",
+        )
     return 0
 
 

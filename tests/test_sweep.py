@@ -165,3 +165,18 @@ def test_a_worker_killed_mid_sweep_leaves_it_complete_with_nothing_duplicated(ti
     for run in runs:
         assert open_run(run).table("detections").equals(open_run(out / "runs" / run.name).table("detections"))
         assert open_run(run).table("movie_metrics").equals(open_run(out / "runs" / run.name).table("movie_metrics"))
+
+
+def test_a_movie_that_shows_no_spheres_is_left_out_and_the_rest_is_finished(tmp_path, movie, capsys):
+    """A recorded sweep with a real bubble movie among its movies: the others are measured and their curve
+    written, the bubble movie is named in one line, and the sweep exits 2."""
+    _, avi = movie
+    bubbles = Path(__file__).parent / "data" / "real" / "cine_781.cine"
+    sweep, out = tmp_path / "lab.toml", tmp_path / "out"
+    entries = "".join(f'[[movie]]\npath = "{avi.as_posix()}"\nphi = {phi}\n\n' for phi in (0.72, 0.70))
+    sweep.write_text(entries + f'[[movie]]\npath = "{bubbles.as_posix()}"\nphi = 0.75\n\n')
+    assert main(["sweep", str(sweep), "-o", str(out), "--workers", "0", "--replicates", "5", "--quiet"]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and str(bubbles) in lines[0] and "left out of the curve" in lines[0]
+    assert pd.read_csv(out / "results" / "curve.csv").phi.tolist() == [0.70, 0.72]
+    assert not (out / "runs" / "phi_0.7500.h5").exists()

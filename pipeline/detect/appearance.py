@@ -8,8 +8,8 @@ the plate, nearly 0 through a sphere), so it is prepared as ``top`` − I / L, L
 back-light and inverted, the frame an inverted camera would give under even light (``top`` the pixel type's full
 scale). L is the polynomial that the signals of the spheres found in the inverted frame follow
 (:func:`pipeline.detect.background.signal_illumination`: each is the light behind the sphere times its opacity), or
-even where they show none. (A grey closing of the frame, smoothed, follows the packing on the scale of D; divided by
-it, the fits of a render were at 2.1 times the CRLB where plain inversion gave 1.35.)
+even where they show none. (A grey closing of the frame, even smoothed, follows the packing on the scale of D, and
+dividing by it moved the fitted centres by more than the CRLB.)
 
 A front-lit plate may also vary additively (a plate lit apart from the spheres, or glowing): where its level P(x)
 changes across the frame by more than :data:`PLATE_UNEVEN` of the spheres' contrast while the spheres' signals stay

@@ -4,7 +4,7 @@ bubbles, a laser spot) from ending in a confident table of garbage.
 
 A layer of spheres in the camera's window shows many spheres wholly inside the frame, each much smaller than the
 frame, and — for the fits of the ideal particle — leaves little light unexplained. The first frame, prepared as the
-method sees it, is judged on three figures:
+method sees it, is judged on four figures:
 
 * ``spheres_inside``: spheres found with their centre at least D/2 inside the frame, at least
   :data:`MIN_SPHERES_INSIDE` (the structure measures need neighbours);

@@ -17,9 +17,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.command import Command, output_path
+from pipeline.command import output_path
 from pipeline.errors import InputError
-from pipeline.readers import Selection, open_movie, parse_frames
+from pipeline.readers import Selection, open_movie, opencv_quiet, parse_frames
 from pipeline.store import atomic_file, open_run
 
 TAIL_FRAMES = 10
@@ -96,9 +96,10 @@ def annotate(
             video = temporary.with_name(temporary.name + suffix)
             if suffix in VIDEO_CODECS:
                 fps = float(reader.attrs.get("fps", run.attrs.get("fps", 25.0)))
-                writer = cv2.VideoWriter(
-                    str(video), cv2.VideoWriter_fourcc(*VIDEO_CODECS[suffix]), fps, (width, height)
-                )
+                with opencv_quiet():
+                    writer = cv2.VideoWriter(
+                        str(video), cv2.VideoWriter_fourcc(*VIDEO_CODECS[suffix]), fps, (width, height)
+                    )
                 if not writer.isOpened():
                     raise InputError(target, f"cannot be written: OpenCV has no {suffix} writer here")
             try:
@@ -148,20 +149,10 @@ def _draw(image: np.ndarray, found, diameter: float, tails: dict[int, deque], ta
         cv2.circle(image, centre, 2 * scale, colour, -1, cv2.LINE_AA, SHIFT)
 
 
-def _add_annotate_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("movie", metavar="MOVIE", help="the movie the run file was detected in")
-    parser.add_argument("run", metavar="RUN.h5", help="run file with detections (and tracks)")
-    parser.add_argument("-o", "--output", required=True, metavar="OUT", help="OUT.png (one frame), OUT.mp4 or OUT.avi")
-    parser.add_argument(
-        "--frames", metavar="A:B", help="frames to draw (default: those the run detected; a PNG draws the first)"
-    )
-    parser.add_argument(
-        "--tail", type=int, default=TAIL_FRAMES, help=f"frames of each track's path drawn (default {TAIL_FRAMES})"
-    )
-
-
-def _run_annotate(args: argparse.Namespace) -> int:
+def run_annotate(args: argparse.Namespace) -> int:
+    """``grainpipe annotate`` (its arguments: :mod:`pipeline.commands`)."""
     target = output_path(args.output)
+    args.tail = TAIL_FRAMES if args.tail is None else args.tail
     if args.tail < 1:
         raise InputError("--tail", f"must be at least 1, not {args.tail}")
     drawn = annotate(args.movie, args.run, target, parse_frames(args.frames) if args.frames else None, args.tail)
@@ -169,12 +160,3 @@ def _run_annotate(args: argparse.Namespace) -> int:
         what = f"frame {drawn[0]}" if len(drawn) == 1 else f"{len(drawn)} frames ({drawn[0]}–{drawn[-1]})"
         print(f"drew {what} of {args.movie} with the spheres of {args.run}; wrote {target}")
     return 0
-
-
-ANNOTATE = Command(
-    "annotate",
-    "draw a run's detections and track tails on the movie's frames (PNG, MP4 or AVI)",
-    _add_annotate_arguments,
-    _run_annotate,
-    takes_config=False,
-)

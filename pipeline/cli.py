@@ -10,6 +10,7 @@ that names the file and the problem.
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 from collections.abc import Sequence
@@ -79,16 +80,17 @@ def build_parser(commands: Sequence[Command]) -> argparse.ArgumentParser:
                 help="override one dotted key, e.g. --set effects.out_of_plane=false (repeatable)",
             )
         common.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
-        child.set_defaults(handler=command.run)
+        child.set_defaults(command_record=command)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``grainpipe`` command line and return its exit status."""
+    quiet_library_logs()
     parser = build_parser(discover_commands())
     args = parser.parse_args(argv)
     try:
-        status = args.handler(args)
+        status = args.command_record.handler()(args)
     except InputError as error:
         print(f"grainpipe {args.command}: {error}", file=sys.stderr)
         return 2
@@ -96,6 +98,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"grainpipe {args.command}: interrupted; files already written are unchanged", file=sys.stderr)
         return 130
     return int(status or 0)
+
+
+def quiet_library_logs() -> None:
+    """Keep libraries' log records (tifffile's warning about a damaged page, say) off standard error: a problem is
+    reported once, in grainpipe's own line. Python prints a warning of a logger without handlers through its
+    last-resort handler; a handler on the root logger that drops records stops that, and handlers a user or a
+    library (Dask) set up themselves still work."""
+    root = logging.getLogger()
+    if not root.handlers:
+        root.addHandler(logging.NullHandler())
 
 
 def entry() -> NoReturn:

@@ -11,6 +11,7 @@ import os
 import sys
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from importlib import import_module
 from pathlib import Path
 from typing import Any
 
@@ -20,13 +21,24 @@ from pipeline.errors import InputError
 
 @dataclass(frozen=True)
 class Command:
-    """A subcommand: its name, one-line help, how it adds its arguments and what it runs."""
+    """A subcommand: its name, one-line help, how it adds its arguments and what it runs.
+
+    ``run`` is the handler, or its place as ``"module:function"``, imported only when the subcommand runs: a
+    command whose work needs SciPy, Numba or pymunk then costs nothing to list or to ask for ``--help``.
+    """
 
     name: str
     help: str
     add_arguments: Callable[[argparse.ArgumentParser], None]
-    run: Callable[[argparse.Namespace], int | None]
+    run: Callable[[argparse.Namespace], int | None] | str
     takes_config: bool = True
+
+    def handler(self) -> Callable[[argparse.Namespace], int | None]:
+        """The handler, imported from its module if ``run`` names it."""
+        if callable(self.run):
+            return self.run
+        module, _, name = self.run.partition(":")
+        return getattr(import_module(module), name)
 
 
 def output_path(text: str | os.PathLike[str]) -> Path:

@@ -1,7 +1,9 @@
 """The analysis side's subcommands: ``detect``, ``link``, ``metrics``, and ``info`` and ``export`` for run files.
 
 Each handler parses its options into a stage's configuration, calls the stage's Python API (the same call a notebook
-or a sweep worker makes), stores what it returns and prints a summary; the stages decide everything else.
+or a sweep worker makes), stores what it returns and prints a summary; the stages decide everything else. The
+handlers import the stages when they run, so that ``grainpipe --help`` and each subcommand's ``--help`` start at
+once.
 """
 
 from __future__ import annotations
@@ -10,15 +12,15 @@ import argparse
 import re
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import pandas as pd
-
-from pipeline.annotate import ANNOTATE
 from pipeline.command import Command, output_path, progress_of, say_notes, settings_of
 from pipeline.config import to_mapping, to_toml
 from pipeline.errors import InputError
 from pipeline.parallel import default_workers
-from pipeline.store import CONFIG_ATTR_PREFIX, StreamedTable, file_fingerprint, open_run, write_stage, write_table_file
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 TABLE_SUFFIXES = (".csv", ".parquet")
 METHODS = ("fast", "accurate", "profile", "centroid", "radial-symmetry")
@@ -35,6 +37,8 @@ def _add_info_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_info(args: argparse.Namespace) -> int:
+    from pipeline.store import CONFIG_ATTR_PREFIX, open_run
+
     run = open_run(args.run)
     print(f"{run.path}")
     for key in sorted(run.attrs):
@@ -57,6 +61,8 @@ def _add_export_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_export(args: argparse.Namespace) -> int:
+    from pipeline.store import open_run, write_table_file
+
     target = output_path(args.output)
     suffix = target.suffix.lower()
     if suffix not in TABLE_SUFFIXES:
@@ -125,6 +131,7 @@ def _detect_into(target: Path, args: argparse.Namespace, settings: dict, source:
     """Detect ``args.movie`` into the run file ``target`` (streamed), saying its notes and a summary."""
     from pipeline.detect import plan_detection
     from pipeline.readers import parse_frames
+    from pipeline.store import StreamedTable, file_fingerprint, write_stage
 
     if args.workers is not None and args.workers < 1:
         raise InputError("--workers", f"must be at least 1, not {args.workers}")
@@ -182,6 +189,8 @@ def _add_link_arguments(parser: argparse.ArgumentParser) -> None:
 
 def read_table(path: Path) -> pd.DataFrame:
     """A user's CSV or Parquet table (CSV read with pyarrow)."""
+    import pandas as pd
+
     try:
         return pd.read_csv(path, engine="pyarrow") if path.suffix.lower() == ".csv" else pd.read_parquet(path)
     except FileNotFoundError:
@@ -193,6 +202,7 @@ def read_table(path: Path) -> pd.DataFrame:
 
 def _run_link(args: argparse.Namespace) -> int:
     from pipeline.link import frames_of
+    from pipeline.store import open_run
 
     source = Path(args.input)
     if source.suffix.lower() in TABLE_SUFFIXES:
@@ -226,6 +236,7 @@ def _link_into(
 ) -> None:
     """Link detections (``frames``, as :class:`pipeline.link.Linking` takes them) into the run file ``target``."""
     from pipeline.link import plan_linking
+    from pipeline.store import StreamedTable, write_stage
 
     linking = plan_linking(settings, diameter, fps, source)
     table = StreamedTable(linking.chunks(frames, progress=progress_of(args, "link")), {"length": linking.lengths_of})
@@ -258,6 +269,8 @@ def _add_metrics_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _metrics_input(args: argparse.Namespace) -> tuple[pd.DataFrame, dict, str]:
     """The table ``grainpipe metrics`` measures, what its run file knows (D, frame size, φ) and its name."""
+    from pipeline.store import open_run
+
     source = Path(args.input)
     if source.suffix.lower() in TABLE_SUFFIXES:
         if args.output is None:
@@ -292,6 +305,7 @@ def _measure_into(
     """Measure ``table`` into the run file ``target``; ``label`` says which table it is."""
     from pipeline.config import build
     from pipeline.metrics import MetricsConfig, measure
+    from pipeline.store import write_stage
 
     source = Path(getattr(args, "input", None) or target)
     config = build(MetricsConfig, settings, source=args.config or "metrics.toml")
@@ -332,6 +346,7 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
 def _run_run(args: argparse.Namespace) -> int:
     from pipeline.chain import run_settings
     from pipeline.config import merge, parse_overrides, read_toml
+    from pipeline.store import open_run
 
     target = output_path(args.output)
     source = args.config or "--set"
@@ -379,6 +394,16 @@ def _run_curve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_annotate_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("movie", metavar="MOVIE", help="the movie the run file was detected in")
+    parser.add_argument("run", metavar="RUN.h5", help="run file with detections (and tracks)")
+    parser.add_argument("-o", "--output", required=True, metavar="OUT", help="OUT.png (one frame), OUT.mp4 or OUT.avi")
+    parser.add_argument(
+        "--frames", metavar="A:B", help="frames to draw (default: those the run detected; a PNG draws the first)"
+    )
+    parser.add_argument("--tail", type=int, help="frames of each track's path drawn (default 10)")
+
+
 COMMANDS = (
     Command("detect", "find and fit every sphere in every frame of a movie", _add_detect_arguments, _run_detect),
     Command("link", "link detections into trajectories (tracks table)", _add_link_arguments, _run_link),
@@ -392,5 +417,11 @@ COMMANDS = (
     Command("run", "detect, link and measure one movie into one run file", _add_run_arguments, _run_run),
     Command("info", "show what a run file holds: attributes, stages, tables", _add_info_arguments, _run_info, False),
     Command("export", "write one table of a run file to CSV or Parquet", _add_export_arguments, _run_export, False),
-    ANNOTATE,
+    Command(
+        "annotate",
+        "draw a run's detections and track tails on the movie's frames (PNG, MP4 or AVI)",
+        _add_annotate_arguments,
+        "pipeline.annotate:run_annotate",
+        takes_config=False,
+    ),
 )

@@ -21,6 +21,7 @@ lost to the caller.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import struct
@@ -41,6 +42,21 @@ TIFF_SUFFIXES = (".tif", ".tiff")
 HDF5_SUFFIXES = (".h5", ".hdf5")
 CINE_SUFFIXES = (".cine",)
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp")
+
+
+@contextlib.contextmanager
+def opencv_quiet() -> Iterator[None]:
+    """OpenCV's own log (and FFmpeg's, through it) silenced for the block: grainpipe says what went wrong in one line
+    of its own, and a warning OpenCV prints before it ("can't be used to capture by name") would make it two.
+    FFmpeg's level is read from ``OPENCV_FFMPEG_LOGLEVEL`` when OpenCV's FFmpeg backend first starts; a value the
+    user set is kept."""
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # AV_LOG_QUIET
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        yield
+    finally:
+        cv2.utils.logging.setLogLevel(level)
 
 
 class MovieBroken(InputError):
@@ -215,7 +231,8 @@ class _VideoReader(MovieReader):
 
     @staticmethod
     def _open(path: Path, raw: bool) -> cv2.VideoCapture:
-        capture = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+        with opencv_quiet():
+            capture = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
         if raw:
             capture.set(cv2.CAP_PROP_CONVERT_RGB, 0)
         return capture
@@ -262,7 +279,8 @@ class _TiffReader(MovieReader):
             try:
                 frame = self._tiff.pages[index].asarray()
             except Exception as error:  # tifffile raises many types for damaged pages
-                raise MovieBroken(self.path, index, f"the page cannot be read ({type(error).__name__})") from None
+                problem = f"the page cannot be read: the file is truncated or damaged ({type(error).__name__})"
+                raise MovieBroken(self.path, index, problem) from None
             if frame.ndim == 3:
                 frame = _grey(np.ascontiguousarray(np.moveaxis(frame, 0, -1)) if self._planar else frame, "rgb")
             yield index, frame

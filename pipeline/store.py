@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import re
 import tempfile
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -205,12 +206,21 @@ def open_run(path: str | os.PathLike[str]) -> RunFile:
     Raises
     ------
     InputError
-        If the file is missing, not HDF5, or not a grainpipe run file.
+        If the file is missing, not HDF5, not a grainpipe run file, or written by a newer grainpipe whose run-file
+        schema this one does not know (reading it could misread it; adding to it would lose what it knows).
     """
     path = Path(path)
     with _open_for_reading(path) as handle:
         if "schema_version" not in handle.attrs:
             raise InputError(path, "is an HDF5 file but not a grainpipe run file (no schema_version)")
+        schema = handle.attrs["schema_version"]
+        if not isinstance(schema, (int, np.integer)) or schema > SCHEMA_VERSION:
+            writer = _plain(handle.attrs.get("package_version", "unknown"))
+            raise InputError(
+                path,
+                f"was written with run-file schema {schema}, newer than this grainpipe's ({SCHEMA_VERSION}): "
+                f"read it with the grainpipe that wrote it (version {writer})",
+            )
         attrs = {key: _plain(value) for key, value in handle.attrs.items()}
         table_paths: dict[str, str] = {}
 
@@ -283,7 +293,8 @@ def write_stage(
     Raises
     ------
     InputError
-        If an existing file at ``path`` is not a run file, or the folder cannot be written.
+        If an existing file at ``path`` is not a run file (or is one of a newer schema), the folder cannot be
+        written, or writing fails (a full disk): the file at ``path`` is then as it was.
     """
     if stage not in STAGES:
         raise ValueError(f"unknown stage {stage!r}; stages are {STAGES}")
@@ -292,6 +303,34 @@ def write_stage(
     previous = open_run(path) if path.exists() else None
     if stage == STAGES[0]:
         previous = None  # the first stage starts a new run: nothing of an older one still follows from it
+    try:
+        _write_run(path, stage, later, previous, tables, attrs, config_toml, late_attrs, images)
+    except OSError as error:
+        # A full disk or a failing device: the file at ``path`` is as it was (atomic_file), and the user is told so.
+        problem = f"cannot be written ({_os_reason(error)}); the file there, if any, is unchanged"
+        raise InputError(path, problem) from None
+
+
+def _os_reason(error: OSError) -> str:
+    """What an operating-system error says, in a few words (HDF5's own carry the system's message inside)."""
+    if error.strerror:
+        return error.strerror
+    found = re.search(r"error message = '([^']+)'", str(error))
+    return found.group(1) if found else (str(error).split("(")[0].strip() or type(error).__name__)
+
+
+def _write_run(
+    path: Path,
+    stage: str,
+    later: tuple[str, ...],
+    previous: RunFile | None,
+    tables: Mapping[str, pd.DataFrame | StreamedTable],
+    attrs: Mapping[str, Any] | None,
+    config_toml: str | None,
+    late_attrs: Callable[[], Mapping[str, Any]] | None,
+    images: Mapping[str, np.ndarray] | None,
+) -> None:
+    """The body of :func:`write_stage`: the new file written beside ``path`` and moved onto it when complete."""
     with atomic_file(path) as temporary, h5py.File(temporary, "w") as out:
         if previous is not None:
             with h5py.File(path, "r") as source:

@@ -1,5 +1,4 @@
-"""The synthetic side's subcommands, registered with the ``grainpipe`` CLI through the ``grainpipe.commands`` entry
-points: ``simulate`` and ``render`` (and, in :mod:`synthetic.bench`, ``bench``)."""
+"""The handlers of ``grainpipe simulate`` and ``grainpipe render`` (their arguments: :mod:`synthetic.commands`)."""
 
 from __future__ import annotations
 
@@ -8,12 +7,12 @@ import functools
 import time
 from pathlib import Path
 
-from pipeline.command import Command, output_path
+from pipeline.command import output_path
 from pipeline.config import build, merge, parse_overrides, parse_toml, read_toml, to_mapping
 from pipeline.errors import InputError
 from pipeline.progress import progress
 from pipeline.store import CONFIG_ATTR_PREFIX, RunFile, file_fingerprint, open_run, write_stage
-from synthetic.movie import AVI_CODECS, MovieWriter, check_movie_target
+from synthetic.movie import MovieWriter, check_movie_target
 from synthetic.render import Camera, render_movie
 from synthetic.scene import Scene, load_scene, scene_path
 from synthetic.simulate import NotSteadyError, simulate
@@ -32,19 +31,8 @@ FIXED_BY_SIMULATION = (
 """Scene keys that the truth already depends on: rendering cannot change them."""
 
 
-def _add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "scene",
-        metavar="SCENE.toml",
-        help="scene file, or the name of a scene shipped with grainpipe (paper, small, backlit)",
-    )
-    parser.add_argument("-o", "--output", required=True, metavar="TRUTH.h5", help="run file to write")
-    parser.add_argument("--phi", type=float, help="filling fraction φ = N (D/2R)² (overrides particles.phi)")
-    parser.add_argument("--frames", type=int, help="frames to record (overrides run.frames)")
-    parser.add_argument("--seed", type=int, help="random seed (overrides seed)")
-
-
-def _run_simulate(args: argparse.Namespace) -> int:
+def run_simulate(args: argparse.Namespace) -> int:
+    """``grainpipe simulate`` (its arguments: :mod:`synthetic.commands`)."""
     target = output_path(args.output)
     extra: dict = {}
     if args.phi is not None:
@@ -69,25 +57,6 @@ def _run_simulate(args: argparse.Namespace) -> int:
             f"(mm/s)²) in {elapsed:.1f} s; wrote {len(result.truth)} truth rows to {target}"
         )
     return 0
-
-
-SIMULATE = Command(
-    "simulate",
-    "simulate the driven layer of a scene with pymunk and write its ground truth",
-    _add_simulate_arguments,
-    _run_simulate,
-)
-
-
-def _add_render_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("truth", metavar="TRUTH.h5", help="run file written by grainpipe simulate")
-    parser.add_argument("-o", "--output", required=True, metavar="MOVIE", help="MOVIE.avi, MOVIE.tif or MOVIE.h5")
-    parser.add_argument(
-        "--codec", default="raw", choices=sorted(AVI_CODECS), help="AVI codec: raw (default) and ffv1 are lossless"
-    )
-    parser.add_argument(
-        "--no-crlb", action="store_true", help="skip the Cramér–Rao bounds (about 2.5x faster; truth gets no crlb_*)"
-    )
 
 
 def _lookup(mapping: dict, dotted: str) -> object:
@@ -138,7 +107,8 @@ def _rendered_attrs(run: RunFile, scene: Scene, target: Path, frames: int) -> di
     return kept
 
 
-def _run_render(args: argparse.Namespace) -> int:
+def run_render(args: argparse.Namespace) -> int:
+    """``grainpipe render`` (its arguments: :mod:`synthetic.commands`)."""
     target = output_path(args.output)
     run = open_run(args.truth)
     scene = render_scene(run, args.config, args.overrides)
@@ -173,12 +143,3 @@ def _run_render(args: argparse.Namespace) -> int:
             summary += f"; median CRLB x {bound.crlb_x:.4f} px, y {bound.crlb_y:.4f} px"
         print(summary)
     return 0
-
-
-RENDER = Command(
-    "render",
-    "render the movie of a simulated scene with only the effects it names; add the CRLB to its truth (the truth "
-    "file then records this camera and its effects, and a later render starts from them)",
-    _add_render_arguments,
-    _run_render,
-)

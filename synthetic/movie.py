@@ -19,6 +19,7 @@ import numpy as np
 import tifffile
 
 from pipeline.errors import InputError
+from pipeline.readers import opencv_quiet
 from pipeline.store import publish
 
 AVI_CODECS = {"raw": 0, "ffv1": cv2.VideoWriter_fourcc(*"FFV1"), "mjpg": cv2.VideoWriter_fourcc(*"MJPG")}
@@ -85,9 +86,10 @@ class MovieWriter:
     def __enter__(self) -> MovieWriter:
         height, width = self.shape
         if self.suffix == ".avi":
-            self._handle = cv2.VideoWriter(
-                str(self.temporary), cv2.CAP_FFMPEG, AVI_CODECS[self.codec], self.fps, (width, height), False
-            )
+            with opencv_quiet():
+                self._handle = cv2.VideoWriter(
+                    str(self.temporary), cv2.CAP_FFMPEG, AVI_CODECS[self.codec], self.fps, (width, height), False
+                )
             if not self._handle.isOpened():
                 self.temporary.unlink(missing_ok=True)
                 raise InputError(self.path, f"OpenCV cannot write AVI with codec '{self.codec}' here")

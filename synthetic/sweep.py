@@ -25,7 +25,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.command import Command
 from pipeline.config import read_toml
 from pipeline.errors import InputError
 from synthetic.scene import DENSEST_PACKING, scene_path
@@ -278,20 +277,6 @@ def run_sweep(
     return complete_runs()
 
 
-def _add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("sweep", metavar="SWEEP.toml", help="sweep file (e.g. configs/sweeps/quick.toml, or 'quick')")
-    parser.add_argument("-o", "--output", required=True, metavar="DIR", help="folder for the run files and results")
-    where = parser.add_mutually_exclusive_group()
-    where.add_argument(
-        "--workers", type=int, metavar="N", help="local worker processes (default: one per core; 0: in this process)"
-    )
-    where.add_argument(
-        "--scheduler", metavar="ADDRESS", help="an existing Dask cluster's scheduler, e.g. tcp://host:8786"
-    )
-    parser.add_argument("--resume", action="store_true", help="skip the movies whose run files are complete")
-    parser.add_argument("--replicates", type=int, default=400, help="bootstrap replicates of the phase points")
-
-
 def sweep_file(text: str) -> Path:
     """A sweep file: the path, or the name of a sweep shipped with grainpipe (``quick``, ``paper``)."""
     from pipeline.config import defaults_folder
@@ -301,7 +286,8 @@ def sweep_file(text: str) -> Path:
     return path if path.exists() or path.parent != Path(".") or not shipped.is_file() else shipped
 
 
-def _run_sweep(args: argparse.Namespace) -> int:
+def run_sweep_command(args: argparse.Namespace) -> int:
+    """``grainpipe sweep`` (its arguments: :mod:`synthetic.commands`)."""
     from pipeline.curve import write_curve
 
     path = sweep_file(args.sweep)
@@ -333,12 +319,3 @@ def _run_sweep(args: argparse.Namespace) -> int:
             f"{folder / 'results'}",
         )
     return 0
-
-
-SWEEP = Command(
-    "sweep",
-    "a whole φ sweep (synthetic or recorded) through every stage on Dask, then its φ-curve and phase points",
-    _add_sweep_arguments,
-    _run_sweep,
-    takes_config=False,
-)

@@ -33,7 +33,6 @@ import pandas as pd
 from scipy.spatial import cKDTree
 from scipy.stats import chisquare
 
-from pipeline.command import Command
 from pipeline.config import build, parse_toml, stage_settings
 from pipeline.errors import InputError
 from pipeline.metrics import MetricsConfig, MovieResult, Window, measure
@@ -184,18 +183,14 @@ def _metrics_config(run) -> MetricsConfig:
     return build(MetricsConfig, stage_settings("metrics"), source="metrics.toml")
 
 
-def _add_validate_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run", metavar="RUN.h5", help="run file with detections (and tracks)")
-    parser.add_argument("--truth", metavar="TRUTH.h5", help="run file with the ground truth (default: RUN.h5 itself)")
-
-
 def _print_figures(title: str, figures: dict[str, float]) -> None:
     print(f"  {title}:")
     for key, value in figures.items():
         print(f"    {key}: {value:.6g}")
 
 
-def _run_validate(args: argparse.Namespace) -> int:
+def run_validate(args: argparse.Namespace) -> int:
+    """``grainpipe validate`` (its arguments: :mod:`synthetic.commands`)."""
     run = open_run(args.run)
     if not run.has_table("detections") and not run.has_table("tracks"):
         raise InputError(args.run, "has no detections or tracks to validate (run grainpipe detect first)")
@@ -231,13 +226,3 @@ def _run_validate(args: argparse.Namespace) -> int:
                 raise InputError(args.run, str(error)) from None
             _print_figures("structure measures, tracks minus truth", differences)
     return 0
-
-
-VALIDATE = Command(
-    "validate",
-    "compare detections and tracks with the ground truth: recall, precision, error against the Cramér–Rao bound, "
-    "pixel locking, link errors, structure measures",
-    _add_validate_arguments,
-    _run_validate,
-    takes_config=False,
-)

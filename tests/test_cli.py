@@ -96,3 +96,20 @@ def test_failed_simulation_keeps_an_existing_output(tmp_path):
     before = out.read_bytes()
     status = main(["simulate", str(SCENES / "small.toml"), "-o", str(out), "--phi", "0.95", "--quiet"])
     assert status == 2 and out.read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (b"hello, this is text\n", "is not a video OpenCV can open"),
+        (b"RIFF\x00\x10\x00\x00AVI LIST", "is not a video OpenCV can open"),
+    ],
+)
+def test_a_movie_opencv_cannot_open_gives_one_line_and_no_opencv_warning(tmp_path, content, message):
+    """OpenCV prints its own warning on standard error from C before grainpipe's line; it must be silenced."""
+    movie = tmp_path / "movie.avi"
+    movie.write_bytes(content)
+    done = grainpipe("detect", str(movie), "-o", str(tmp_path / "r.h5"))
+    assert done.returncode == 2
+    assert done.stderr.count("\n") == 1 and message in done.stderr and str(movie) in done.stderr
+    assert not (tmp_path / "r.h5").exists()

@@ -15,6 +15,7 @@ from pipeline.detect.edge_fit import FastLocator
 from pipeline.detect.edge_model import opacity_tables
 from pipeline.detect.frame_ops import transmittance
 from pipeline.detect.locator import Locator
+from pipeline.parallel import ordered_map
 
 ILLUMINATION_DEGREE = 3
 """Degree of the polynomial in x and y fitted to the spheres' brightness: the product of a linear gradient and a
@@ -39,7 +40,7 @@ def signal_illumination(table: np.ndarray, shape: tuple[int, int], radius: float
     in x and y fitted by least squares to the spheres at least ``radius`` inside the frame, once more without those
     3 standard deviations off, kept if it fits them significantly better than a constant
     (:data:`ILLUMINATION_SIGNIFICANCE`, F test) and positive everywhere; None otherwise (float32)."""
-    from scipy.stats import f as f_distribution  # imported on use: it is slow to import
+    from scipy.special import fdtrc  # the F distribution's survival function, without scipy.stats' 0.7 s import
 
     height, width = shape
     x, y, signal = table[:, 0], table[:, 1], table[:, 5]
@@ -67,7 +68,7 @@ def signal_illumination(table: np.ndarray, shape: tuple[int, int], radius: float
     fitted = float(np.sum(residual[keep] ** 2))
     flat = float(np.sum((signal[keep] - signal[keep].mean()) ** 2))
     statistic = (flat - fitted) / (terms - 1) / (fitted / (count - terms)) if fitted > 0 else np.inf
-    if not f_distribution.sf(statistic, terms - 1, count - terms) < ILLUMINATION_SIGNIFICANCE:
+    if not fdtrc(terms - 1, count - terms, statistic) < ILLUMINATION_SIGNIFICANCE:
         return None
     u, v = scaled(np.arange(width, dtype=float)[None, :], np.arange(height, dtype=float)[:, None])
     light = np.zeros((height, width))
@@ -176,19 +177,30 @@ def estimate_plate(frames: Callable[[], Iterable[np.ndarray]], locator: FastLoca
     :data:`PLATE_EXCESS`, the noise from the fits' residuals, and if fitting the spheres against the map lowers their
     ``ep`` (:data:`PLATE_GAIN`; ``frames()`` is called a third time).
     """
-    tables = []
+    tables: list[np.ndarray] = []
     sums = None
     fitted = None
+
+    def located(frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        image = np.asarray(frame)
+        table = locator.locate_array(image)[:, :2]
+        return image, table, transmittance(image.shape, table[:, 0], table[:, 1], locator.transparency, locator.radius)
+
+    def again(item: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        image, table = np.asarray(item[0]), item[1]
+        return image, table, transmittance(image.shape, table[:, 0], table[:, 1], locator.transparency, locator.radius)
+
     for pass_index in range(2):
         sums = None
-        for index, frame in enumerate(frames()):
-            image = np.asarray(frame)
+        # The frames' spheres and transmittances on every core; their sums in frame order, so the levels do not
+        # depend on the threads.
+        if pass_index == 0:
+            views = ordered_map(located, frames())
+        else:
+            views = ordered_map(again, zip(frames(), tables, strict=False))
+        for image, table, bare in views:
             if pass_index == 0:
-                tables.append(locator.locate_array(frame)[:, :2])
-            elif index >= len(tables):
-                break
-            xs, ys = tables[index][:, 0], tables[index][:, 1]
-            bare = transmittance(image.shape, xs, ys, locator.transparency, locator.radius)
+                tables.append(table)
             if sums is None:
                 sums = np.zeros((7, *image.shape))
             if fitted is None:
@@ -240,8 +252,8 @@ def estimate_plate(frames: Callable[[], Iterable[np.ndarray]], locator: FastLoca
     # the focal plane, say), the model's misfit near their edges can pass for texture.
     checked = [frame for index, frame in enumerate(frames()) if index % PLATE_CHECK_EVERY == 0]
     against = FastLocator(locator.config, relative)
-    even = np.median(np.concatenate([locator.locate_array(frame)[:, 6] for frame in checked]))
-    textured = np.median(np.concatenate([against.locate_array(frame)[:, 6] for frame in checked]))
+    even = np.median(np.concatenate([rows[:, 6] for rows in ordered_map(locator.locate_array, checked)]))
+    textured = np.median(np.concatenate([rows[:, 6] for rows in ordered_map(against.locate_array, checked)]))
     return relative if textured < PLATE_GAIN * even else None
 
 

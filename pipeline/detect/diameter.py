@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
 
 from pipeline.detect.config import DetectConfig
 from pipeline.detect.frame_ops import levels
@@ -142,6 +141,8 @@ def outline_radius(profile: RadialProfile) -> float | None:
     which T changes, from 2 px inside to 2 px outside, by more than :data:`OUTLINE_CONTRAST` of its whole range,
     with a parabola through it and its neighbours — whatever the look, a bright disk's edge or a dark rim against
     the plate. None if that edge lies within 2 px of the profile's end (the plate beyond it not seen)."""
+    from scipy.ndimage import gaussian_filter1d  # imported on use: scipy.ndimage takes 0.2 s to import
+
     r, brightness = profile.r_px, profile.brightness
     steepness = gaussian_filter1d(np.abs(np.gradient(brightness, r)), OUTLINE_SMOOTHING_PX / PROFILE_BIN_PX)
     inner = steepness[1:-1]

@@ -446,25 +446,20 @@ def _flat_fielded(
 def _plate_map(reader: MovieReader, locator: Locator) -> tuple[np.ndarray | None, int]:
     """The plate's relative brightness from up to :data:`PLATE_FRAMES` frames spread over the selection
     (:func:`pipeline.detect.background.estimate_plate`), on frames divided by the illumination first if ``locator``
-    does, and the number of frames used. A movie that breaks stops the sampling there (detection reports the
-    break)."""
+    does, and the number of frames used. The sampled frames are read once and held as read (the estimate looks at
+    them up to three times). A movie that breaks stops the sampling there (detection reports the break)."""
     start, frames = reader.selection.start, len(reader)
     step = max(1, frames // PLATE_FRAMES)
     prepare, inner = (locator.flat, locator.locator) if isinstance(locator, FlatFielded) else (np.asarray, locator)
     stop = min(start + step * PLATE_FRAMES, start + frames)
-    used = [0]
-
-    def sampled() -> Iterator[np.ndarray]:
-        used[0] = 0
-        try:
-            for index, frame in reader.read(start, stop):
-                if (index - start) % step == 0:
-                    used[0] += 1
-                    yield prepare(frame)
-        except MovieBroken:
-            return
-
-    return estimate_plate(sampled, inner), used[0]
+    kept = []
+    try:
+        for index, frame in reader.read(start, stop):
+            if (index - start) % step == 0:
+                kept.append(frame)
+    except MovieBroken:
+        pass
+    return estimate_plate(lambda: (prepare(frame) for frame in kept), inner), len(kept)
 
 
 def _detections_chunk(indices: list[np.ndarray], found: list[np.ndarray]) -> pd.DataFrame:

@@ -35,7 +35,6 @@ from dataclasses import dataclass
 import cv2
 import numba
 import numpy as np
-from scipy.signal import savgol_filter
 
 from pipeline.detect.config import DetectConfig
 from pipeline.detect.frame_ops import (
@@ -282,6 +281,8 @@ def profile_about(
     grid = (np.arange(bins) + 0.5) * PROFILE_BIN_PX
     brightness = np.interp(grid, r, brightness)
     window = 2 * round(0.5 * PROFILE_SMOOTHING_PX / PROFILE_BIN_PX) + 1
+    from scipy.signal import savgol_filter  # imported on use: scipy.signal takes 0.4 s to import
+
     brightness = savgol_filter(brightness, window, 2, mode="interp")
     # Start at r = 0 with a flat top: T′(0) = 0.
     return RadialProfile(np.r_[0.0, grid], np.r_[brightness[0], brightness])

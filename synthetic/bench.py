@@ -1,68 +1,71 @@
 """Benchmarks: what accuracy costs in time, as ratios to an anchor measured in the same run (``grainpipe bench``).
 
-``grainpipe bench render`` measures the camera: frames per second for the paper's 15 mm window at φ = 0.72 with the
-default look and noise, with and without the Cramér–Rao bounds, against the rate at which OpenCV decodes the same
-frames from an uncompressed AVI (the anchor); the cost of each effect; and the supersampling knob's cost (template
-build time) against its accuracy (centroid bias and pixel error against a 32 × 32-sample integral).
+``grainpipe bench -o DIR`` measures every stage and writes one report (:mod:`synthetic.report`: ``REPORT.md``, a CSV
+per table, a plot per accuracy-against-cost table with its Pareto front and the default marked); ``--quick`` makes
+every table smaller (:data:`QUICK` against :data:`FULL`). The stages:
 
-``grainpipe bench link`` measures the tracker on the whole paper cell at φ = 0.80 (≈ 5800 spheres per frame, true
-positions plus 0.03 px of noise, 840 Hz): milliseconds per frame against ``trackpy.link`` on the same frames with the
-same search range and memory (trackpy comes with the ``bench`` extra), the fraction of links that are correct, a search
-range at which trackpy gives up on its subnetworks, and the cost per frame from 500 to 50 000 spheres (the cell tiled).
+* **simulate** — a simulated step (the bath's kicks through pymunk's batch API plus ``Space.step``) against a bare
+  ``Space.step`` on the same space; overlap and granular temperature against cost for a range of time steps
+  (``run.substeps``, the simulator's accuracy knob);
+* **render** — frames per second for the paper's window against decoding the same frames from an uncompressed AVI
+  (the anchor), each effect's cost, and supersampling's cost against its accuracy;
+* **detect** — decode and locate end to end on rendered movies with known truth (the paper window with the disk,
+  specular and back-lit looks, and a wide view of ≈ 5000 spheres), every method against the bare decode and against
+  ``trackpy.locate`` on the same frames, with recall, precision and σ / CRLB (robust and RMS); and the default's and
+  trackpy's accuracy at three φ and three noise levels;
+* **link** — the tracker against ``trackpy.link`` on true trajectories with noise (a linker scored alone, not for a
+  detector's misses), its knobs against correct links, and its cost from 500 to 50 000 spheres a frame;
+* **metrics** — every per-frame measure against freud's Voronoi, ψ6 and g(r) on the same frames, and the movie's
+  standard errors against the frames averaged;
+* **chain** — ``grainpipe run`` and the three stage commands as a user runs them, start-up included, on the
+  camera's movies of 84 to 8400 frames, against the raw decode and the camera's 840 frames/s, with peak memory.
 
-``grainpipe bench metrics`` times every per-frame measure together (:func:`pipeline.metrics.measure`: Voronoi cells,
-ζ and classes, ψ6, g(r) with its edge correction, g(D), the Lindemann ratios) on the paper window at φ = 0.72 and on
-the whole paper cell at φ = 0.80, against freud (the ``bench`` extra) computing Voronoi cells, ψ6 and g(r) on the same
-frames in a box padded to keep its periodic images apart — freud has no open window and no shape factor, so the anchor
-does less work than grainpipe does. It also reports how far freud's local ψ6 is from grainpipe's on the cells kept.
-
-``grainpipe bench detect`` measures detection end to end on rendered movies with known truth — decoding a raw AVI and
-locating every sphere — for the paper window (512², φ = 0.72; the disk look and the specular one) and a wide 1024²
-view of a larger cell (≈ 5000 spheres of 14 px): frames per second against the bare decode rate of the same file
-(the anchor) and against ``trackpy.locate`` on the same frames (the ``bench`` extra), with each method's recall,
-precision and σ / CRLB (robust and RMS, 1 at the bound).
-
-``grainpipe bench simulate`` measures
-
-* the cost of one simulated step of :class:`synthetic.simulate.DrivenLayer` (the bath's kicks through pymunk's batch
-  API plus ``Space.step``) against a bare ``Space.step`` on the same space, for the paper's cell at φ = 0.80;
-* steps per second and wall seconds per simulated second for ``small.toml`` and ``paper.toml``;
-* overlap against cost for a few time steps (``run.substeps``), the simulator's accuracy knob.
-
-Each timing is the median of several interleaved repeats, so that load from other processes on a shared machine
-hits the anchor and the measurement alike.
+trackpy and freud come with the ``bench`` extra. Each timing is the median of several interleaved repeats, so that
+load from other processes on a shared machine hits the anchor and the measurement alike.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import math
 import os
+import platform
+import shlex
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from pipeline.command import Command
+from pipeline import __version__
 from pipeline.config import build, defaults_folder, read_toml
 from pipeline.detect import DetectConfig, make_locator, plan_detection
 from pipeline.errors import InputError
-from pipeline.link import LinkConfig, Linking, Tracker, frames_of
+from pipeline.link import LinkConfig, Linking, Tracker, frames_of, link_detections
 from pipeline.metrics import MetricsConfig, Window, measure, voronoi_cells
 from pipeline.parallel import default_workers, ordered_map
 from pipeline.particle_model import build_templates, draw_sphere
 from pipeline.readers import MappedMovie, Selection, open_movie
+from pipeline.store import write_stage
 from synthetic.movie import MovieWriter
 from synthetic.render import Camera, look_for, render_movie
+from synthetic.report import Table, Tradeoff, compare, write_report
 from synthetic.scene import Scene, load_scene
 from synthetic.simulate import DrivenLayer, pair_overlaps, simulate, start_layer
 from synthetic.validate import figures, match
 
 SCENES = defaults_folder() / "scenes"
+QUICK_RUN = ("run.equilibration_min_s=0.02", "run.steady_tolerance=0.2", "run.freezing_rate_per_s=0.5")
+"""Overrides for a benchmark movie: a short approach to φ and to the steady state. Its cost and its structure
+matter, not how well its temperature has settled."""
 
 
 def dense_layer(scene: Scene, settle_frames: int = 20) -> DrivenLayer:
@@ -132,46 +135,74 @@ def overlap_cost(scene: Scene, substeps: int, frames: int, overrides: Sequence[s
         "mean": float(overlaps.mean() / diameter),
         "max": float(overlaps.max() / diameter),
         "wall_s_per_simulated_s": elapsed / simulated_s,
+        "temperature": float(result.attrs["granular_temperature_mm2_s2"]),
     }
 
 
-def bench_simulate(
-    repeats: int, steps: int, frames: int, config: str | None = None, overrides: Sequence[str] = ()
-) -> str:
-    """Run the simulation benchmarks and return the report as Markdown tables.
-
-    ``config`` and ``overrides`` change every benchmarked scene (e.g. ``run.solver_iterations=5``)."""
-    lines = ["## Simulation step: full step against a bare pymunk Space.step (median of interleaved repeats)", ""]
-    lines.append("| scene | φ | spheres | full step (ms) | bare step (ms) | ratio | steps/s | wall s per simulated s |")
-    lines.append("|---|---|---|---|---|---|---|---|")
+def bench_simulate(repeats: int, steps: int, frames: int) -> list[Table]:
+    """The simulation's tables: the cost of a step against a bare ``Space.step``, and overlap and granular
+    temperature against cost for a range of time steps (``run.substeps``, the simulator's accuracy knob)."""
+    rows = []
     for name, phi in (("paper", 0.80), ("paper", 0.72), ("small", 0.72), ("small", 0.80)):
-        scene = load_scene(SCENES / f"{name}.toml", config, [*overrides, f"particles.phi={phi}"])
+        scene = load_scene(SCENES / f"{name}.toml", overrides=[f"particles.phi={phi}"])
         cost = step_cost(scene, steps, repeats)
-        lines.append(
-            f"| {name} | {phi:.2f} | {cost['n']} | {1e3 * cost['full_s']:.3f} | {1e3 * cost['bare_s']:.3f} | "
-            f"{cost['ratio']:.2f} | {cost['steps_per_s']:.0f} | {cost['wall_s_per_simulated_s']:.1f} |"
+        rows.append(
+            {
+                "scene": f"{name}, φ = {phi:.2f}",
+                "spheres": cost["n"],
+                "full step (ms)": 1e3 * cost["full_s"],
+                "bare Space.step, anchor (ms)": 1e3 * cost["bare_s"],
+                "ratio to anchor": cost["ratio"],
+                "steps/s": cost["steps_per_s"],
+                "wall s per simulated s": cost["wall_s_per_simulated_s"],
+            }
         )
-    lines += ["", "## Overlap against cost: the time step is the accuracy knob (small cell, every pair in contact)", ""]
-    lines.append(
-        "| φ | substeps per frame | time step (µs) | mean overlap (% D) | max overlap (% D) | wall s per simulated s |"
+    step = Table(
+        "simulate_step",
+        f"One simulated step (the bath's kicks and pymunk's step) against a bare pymunk `Space.step` on the same "
+        f"space; median of {repeats} interleaved repeats of {steps} steps",
+        pd.DataFrame(rows),
     )
-    lines.append("|---|---|---|---|---|---|")
+    default = read_toml(SCENES / "paper.toml")["run"]["substeps"]
+    rows = []
     for phi in (0.60, 0.80):
-        scene = load_scene(SCENES / "small.toml", config, [*overrides, f"particles.phi={phi}"])
+        scene = load_scene(SCENES / "small.toml", overrides=[f"particles.phi={phi}"])
         for substeps in (8, 16, 32, 48):
-            cost = overlap_cost(scene, substeps, frames, overrides)
-            step_us = 1e6 / (scene.camera.fps * substeps)
-            lines.append(
-                f"| {phi:.2f} | {substeps} | {step_us:.1f} | {100 * cost['mean']:.3f} | {100 * cost['max']:.3f} | "
-                f"{cost['wall_s_per_simulated_s']:.1f} |"
+            cost = overlap_cost(scene, substeps, frames)
+            rows.append(
+                {
+                    "substeps per frame": f"{substeps}, φ = {phi:.2f}",
+                    "φ": phi,
+                    "time step (µs)": 1e6 / (scene.camera.fps * substeps),
+                    "mean overlap (% D)": 100 * cost["mean"],
+                    "max overlap (% D)": 100 * cost["max"],
+                    "granular temperature (mm²/s²)": cost["temperature"],
+                    "wall s per simulated s": cost["wall_s_per_simulated_s"],
+                }
             )
-    return "\n".join(lines) + "\n"
+    accuracy = Table(
+        "simulate_substeps",
+        f"Overlap and temperature against cost: the time step is the accuracy knob (small cell, {frames} frames, "
+        "every recorded pair in contact)",
+        pd.DataFrame(rows),
+        note=f"The shipped scenes take {default} substeps per frame. The granular temperature is the energy balance "
+        "of the driven layer: the kicks' heating against the collisions' loss; it converges as the step shrinks.",
+        tradeoff=Tradeoff(
+            "wall s per simulated s", "max overlap (% D)", f"{default}, φ = 0.80", "φ", log_accuracy=True
+        ),
+    )
+    return [step, accuracy]
 
 
-def window_truth(phi: float, frames: int, config: str | None, overrides: Sequence[str]) -> tuple[Scene, Any]:
+def window_truth(
+    phi: float, frames: int, config: str | None, overrides: Sequence[str], settled: bool = False
+) -> tuple[Scene, Any]:
     """Truth of the paper's camera window at ``phi`` (simulated in the small cell: the same window, the same density
     of spheres in it, a fraction of the cost of the paper's cell)."""
-    scene = load_scene(SCENES / "small.toml", config, [*overrides, f"particles.phi={phi}", f"run.frames={frames}"])
+    quick = () if settled else QUICK_RUN
+    scene = load_scene(
+        SCENES / "small.toml", config, [*quick, *overrides, f"particles.phi={phi}", f"run.frames={frames}"]
+    )
     return scene, simulate(scene).truth
 
 
@@ -204,9 +235,10 @@ def reader_rate(path: Path) -> float:
     return count / (time.perf_counter() - started)
 
 
-def bench_render(repeats: int, frames: int, config: str | None = None, overrides: Sequence[str] = ()) -> str:
-    """Run the camera benchmarks and return the report as Markdown tables."""
-    scene, truth = window_truth(0.72, frames, config, overrides)
+def bench_render(repeats: int, frames: int) -> list[Table]:
+    """The camera's tables: frames per second against decoding the same frames, each effect's cost, and the
+    supersampling knob's cost against its accuracy."""
+    scene, truth = window_truth(0.72, frames, None, ())
     spheres = truth.groupby("frame").size().mean()
     started = time.perf_counter()
     Camera(scene)
@@ -214,47 +246,45 @@ def bench_render(repeats: int, frames: int, config: str | None = None, overrides
     images: list[np.ndarray] = []
     render_movie(truth, scene, images.append, with_crlb=False)
     anchor = decode_rate(images, scene.camera.fps, repeats)
-    lines = [
-        f"## Rendering the paper window (15 × 15 mm, 512 × 512 px) at φ = 0.72: {spheres:.0f} spheres per frame, "
-        f"{scene.camera.look} look, shot and read noise, 8 bit; {os.cpu_count()} threads; median of {repeats}",
-        "",
-        "| what | frames/s | ratio to raw-AVI decode of the same frames |",
-        "|---|---|---|",
-        f"| raw-AVI decode (anchor) | {anchor:.0f} | 1.00 |",
-    ]
-    for label, with_crlb in (("render, frames only (`--no-crlb`)", False), ("render with the CRLB", True)):
+    rows = [{"what": "raw-AVI decode of the same frames (anchor)", "frames/s": anchor, "ratio to decode": 1.0}]
+    for label, with_crlb in (("render, frames only (--no-crlb)", False), ("render with the CRLB", True)):
         rate = render_rate(truth, scene, repeats, with_crlb)
-        lines.append(f"| {label} | {rate:.0f} | {rate / anchor:.2f} |")
-    lines += ["", f"Templates for the look are built once per run: {build_s:.2f} s.", ""]
-    lines += [
-        "## Cost of each effect (frames only, from a noise-free base)",
-        "",
-        "| effect on | frames/s |",
-        "|---|---|",
-    ]
+        rows.append({"what": label, "frames/s": rate, "ratio to decode": rate / anchor})
+    rate = Table(
+        "render_rate",
+        f"Rendering the paper window (512 × 512 px) at φ = 0.72: {spheres:.0f} spheres a frame, {scene.camera.look} "
+        f"look, shot and read noise, 8 bit, {os.cpu_count()} threads; median of {repeats}",
+        pd.DataFrame(rows),
+        note=f"The look's templates are built once per run ({build_s:.2f} s here).",
+    )
+    rows = []
     base = ["effects.shot_noise=false", "effects.read_noise=false"]
     for effect in ("none", "shot_noise", "read_noise", "illumination", "background", "motion_blur", "out_of_plane"):
         if effect == "out_of_plane":
-            scene_k, truth_k = window_truth(0.72, frames, config, [*overrides, *base, "effects.out_of_plane=true"])
+            scene_k, truth_k = window_truth(0.72, frames, None, [*base, "effects.out_of_plane=true"])
         else:
             sets = [*base] if effect == "none" else [*base, f"effects.{effect}=true"]
-            scene_k = load_scene(SCENES / "small.toml", config, [*overrides, *sets, "particles.phi=0.72"])
+            scene_k = load_scene(SCENES / "small.toml", overrides=[*sets, "particles.phi=0.72"])
             truth_k = truth
         Camera(scene_k)
-        lines.append(f"| {effect} | {render_rate(truth_k, scene_k, repeats, False):.0f} |")
-    lines += [
-        "",
-        "## Supersampling: template build cost against accuracy (disk look, isolated sphere, noise-free)",
-        "",
-        "| samples per pixel and axis | build (s) | max centroid bias (px) | max pixel error (% of peak) |",
-        "|---|---|---|---|",
-    ]
-    for samples in (1, 2, 4, 8):
-        lines.append("| " + " | ".join(supersample_accuracy(scene, samples)) + " |")
-    return "\n".join(lines) + "\n"
+        rows.append({"effect on": effect, "frames/s": render_rate(truth_k, scene_k, repeats, False)})
+    effects = pd.DataFrame(rows)
+    effects["ratio to none"] = effects["frames/s"] / effects["frames/s"].iloc[0]
+    effect_table = Table("render_effects", "Each effect's cost (frames only, from a noise-free base)", effects)
+    rows = [supersample_accuracy(scene, samples) for samples in (1, 2, 4, 8)]
+    supersample = Table(
+        "render_supersample",
+        "Supersampling: template build cost against accuracy (disk look, an isolated sphere, noise-free, against a "
+        "32 × 32-sample integral)",
+        pd.DataFrame(rows),
+        note=f"The shipped scenes take {scene.camera.supersample} samples per pixel and axis.",
+        tradeoff=Tradeoff("build (s)", "max centroid bias (px)", str(scene.camera.supersample), log_accuracy=True),
+        formats={"max centroid bias (px)": ".1e"},
+    )
+    return [rate, effect_table, supersample]
 
 
-def supersample_accuracy(scene: Scene, samples: int) -> list[str]:
+def supersample_accuracy(scene: Scene, samples: int) -> dict[str, Any]:
     """Build time, centroid bias over 25 random phases and pixel error against a 32² integral at ``samples``."""
     look = look_for("disk", scene.diameter_px, scene.optics)
     build_templates.cache_clear()
@@ -279,7 +309,12 @@ def supersample_accuracy(scene: Scene, samples: int) -> list[str]:
                 exact[row] = look.profile(np.hypot(sx - x, sy - y))[0].mean(axis=(0, 1))
             error = max(error, float(np.abs(image - exact).max()))
     build_templates.cache_clear()
-    return [str(samples), f"{build_s:.2f}", f"{bias:.1e}", f"{100 * error:.3f}"]
+    return {
+        "samples per pixel and axis": str(samples),
+        "build (s)": build_s,
+        "max centroid bias (px)": bias,
+        "max pixel error (% of peak)": 100 * error,
+    }
 
 
 def cell_trajectories(frames: int, noise_px: float = 0.03) -> tuple[pd.DataFrame, float, float]:
@@ -311,10 +346,10 @@ def tile(table: pd.DataFrame, copies: int, spacing: float) -> pd.DataFrame:
     return pd.concat(parts, ignore_index=True).sort_values(["frame", "sphere"], kind="stable", ignore_index=True)
 
 
-def link_with_tracker(table: pd.DataFrame, search_range: float, memory: int) -> np.ndarray:
+def link_with_tracker(table: pd.DataFrame, search_range: float, memory: int, predict: bool = True) -> np.ndarray:
     """Particle ids that ``grainpipe link`` gives every row of a table sorted by frame (:class:`pipeline.link.Linking`,
-    the prediction on)."""
-    config = LinkConfig(max_speed_diameters_per_s=1.0, search_range_px=search_range, memory=memory, predict=True)
+    the prediction on unless ``predict`` is false)."""
+    config = LinkConfig(max_speed_diameters_per_s=1.0, search_range_px=search_range, memory=memory, predict=predict)
     linking = Linking(Tracker(search_range=search_range, memory=memory), config, "bench")
     return np.concatenate([chunk.particle.to_numpy() for chunk in linking.chunks(frames_of(table))])
 
@@ -327,8 +362,22 @@ def correct_fraction(table: pd.DataFrame, ids: np.ndarray) -> float:
     return float(np.mean(linked[1:][same] == linked[:-1][same]))
 
 
-def bench_link(repeats: int, frames: int) -> str:
-    """Run the linking benchmarks and return the report as Markdown tables."""
+def _timed_links(
+    table: pd.DataFrame, repeats: int, search_range: float, memory: int, predict: bool = True
+) -> tuple[float, np.ndarray]:
+    """Median seconds per frame of :func:`link_with_tracker` over ``repeats`` runs, and the ids of the last."""
+    costs = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        ids = link_with_tracker(table, search_range, memory, predict)
+        costs.append((time.perf_counter() - started) / table.frame.nunique())
+    return statistics.median(costs), ids
+
+
+def bench_link(repeats: int, frames: int) -> list[Table]:
+    """The linking tables: grainpipe's tracker against ``trackpy.link`` on true positions with noise (so that the
+    linker is scored alone, not for a detector's misses), its knobs (search range, prediction) against correct links,
+    a search range at which trackpy gives up, and the cost from 500 to 50 000 spheres a frame."""
     try:
         import trackpy
     except ImportError:
@@ -347,41 +396,75 @@ def bench_link(repeats: int, frames: int) -> str:
         theirs.append((time.perf_counter() - started) / frames)
     ours_s, theirs_s = statistics.median(ours), statistics.median(theirs)
     their_ids = linked.sort_index().particle.to_numpy()
-    lines = [
-        f"## Linking the paper cell at φ = 0.80: {spheres:.0f} spheres per frame, {frames} frames, search range "
-        f"{search_range:.1f} px ({search_range / diameter:.2f} D), memory {memory}; median of {repeats}",
-        "",
-        "| linker | ms per frame | speed-up over trackpy | links correct |",
-        "|---|---|---|---|",
-        f"| trackpy.link (anchor) | {1e3 * theirs_s:.1f} | 1.00 | {correct_fraction(table, their_ids):.6f} |",
-        f"| grainpipe Tracker | {1e3 * ours_s:.2f} | {theirs_s / ours_s:.1f} | {correct_fraction(table, ids):.6f} |",
-        "",
-        "## A search range where trackpy's subnetworks overflow",
-        "",
-        "| search range | trackpy.link | grainpipe Tracker: ms per frame | links correct |",
-        "|---|---|---|---|",
-    ]
-    short = table[table.frame < min(frames, 10)]
+    versus = Table(
+        "link_trackpy",
+        f"Linking the paper cell at φ = 0.80: {spheres:.0f} spheres a frame, {frames} frames, true positions with "
+        f"0.03 px of noise, search range {search_range:.1f} px ({search_range / diameter:.2f} D), memory {memory}; "
+        f"median of {repeats}",
+        pd.DataFrame(
+            [
+                {
+                    "linker": "trackpy.link (anchor)",
+                    "ms per frame": 1e3 * theirs_s,
+                    "speed-up over trackpy": 1.0,
+                    "links correct": correct_fraction(table, their_ids),
+                },
+                {
+                    "linker": "grainpipe Tracker",
+                    "ms per frame": 1e3 * ours_s,
+                    "speed-up over trackpy": theirs_s / ours_s,
+                    "links correct": correct_fraction(table, ids),
+                },
+            ]
+        ),
+        note="trackpy.link is given the same search range and memory, its default (recursive) link strategy, as "
+        "its walkthrough runs it.",
+        formats={"links correct": ".6f"},
+    )
+    rows = []
+    short = table[table.frame < min(frames, 20)]
+    for factor in (0.5, 1.0, 2.0):
+        for predict in (True, False):
+            cost, ids = _timed_links(short, repeats, factor * search_range, memory, predict)
+            correct = correct_fraction(short, ids)
+            rows.append(
+                {
+                    "knobs": f"{factor:g} × range, prediction {'on' if predict else 'off'}",
+                    "search range (px)": factor * search_range,
+                    "ms per frame": 1e3 * cost,
+                    "links correct": correct,
+                    "links wrong": 1.0 - correct,
+                }
+            )
+    knobs = Table(
+        "link_knobs",
+        f"The tracker's knobs against correct links (the paper cell at φ = 0.80, {short.frame.nunique()} frames)",
+        pd.DataFrame(rows),
+        note="The range is a multiple of the default (420 D/s at 840 Hz, the fastest sphere of the paper's movies); "
+        "prediction moves each sphere by its last velocity before the search.",
+        tradeoff=Tradeoff("ms per frame", "links wrong", "1 × range, prediction on", log_accuracy=False),
+        formats={"links correct": ".6f", "links wrong": ".2e"},
+    )
+    rows = []
+    few = table[table.frame < min(frames, 10)]
     for factor in (1.0, 2.0):
         wide = factor * diameter
         try:
-            trackpy.link(short[["frame", "x", "y"]], wide, memory=memory)
+            trackpy.link(few[["frame", "x", "y"]], wide, memory=memory)
             outcome = "links"
         except trackpy.SubnetOversizeException:
             outcome = "raises SubnetOversizeException"
-        started = time.perf_counter()
-        ids = link_with_tracker(short, wide, memory)
-        cost = (time.perf_counter() - started) / short.frame.nunique()
-        lines.append(
-            f"| {factor:.0f} D ({wide:.0f} px) | {outcome} | {1e3 * cost:.1f} | {correct_fraction(short, ids):.6f} |"
+        cost, ids = _timed_links(few, 1, wide, memory)
+        rows.append(
+            {
+                "search range": f"{factor:.0f} D ({wide:.0f} px)",
+                "trackpy.link": outcome,
+                "grainpipe ms per frame": 1e3 * cost,
+                "grainpipe links correct": correct_fraction(few, ids),
+            }
         )
-    lines += [
-        "",
-        "## Cost per frame against the number of spheres (the cell, cut to a disk or tiled)",
-        "",
-        "| spheres per frame | ms per frame | µs per sphere | links correct |",
-        "|---|---|---|---|",
-    ]
+    oversize = Table("link_wide", "A search range where trackpy's subnetworks overflow", pd.DataFrame(rows))
+    rows = []
     first = table[table.frame == 0]
     centre = first[["x", "y"]].mean().to_numpy()
     spacing = float(first.x.max() - first.x.min()) + 2.0 * diameter
@@ -393,32 +476,44 @@ def bench_link(repeats: int, frames: int) -> str:
         else:
             sized = tile(table, round(float(np.sqrt(target / spheres))), spacing)
         count = sized.groupby("frame").size().mean()
-        costs = []
-        for _ in range(repeats):
-            started = time.perf_counter()
-            ids = link_with_tracker(sized, search_range, memory)
-            costs.append((time.perf_counter() - started) / frames)
-        cost = statistics.median(costs)
-        lines.append(
-            f"| {count:.0f} | {1e3 * cost:.2f} | {1e6 * cost / count:.2f} | {correct_fraction(sized, ids):.6f} |"
+        cost, ids = _timed_links(sized, repeats, search_range, memory)
+        rows.append(
+            {
+                "spheres a frame": round(count),
+                "ms per frame": 1e3 * cost,
+                "µs per sphere": 1e6 * cost / count,
+                "links correct": correct_fraction(sized, ids),
+            }
         )
-    return "\n".join(lines) + "\n"
+    scaling = Table(
+        "link_scaling",
+        "The tracker's cost against the number of spheres a frame (the cell cut to a disk, or tiled)",
+        pd.DataFrame(rows),
+        formats={"links correct": ".6f"},
+    )
+    return [versus, knobs, oversize, scaling]
 
 
 def freud_frame_cost(frames: list[np.ndarray], window: np.ndarray, r_max: float, bins: int) -> float:
-    """Mean seconds per frame of freud's Voronoi, Hexatic (k = 6, Voronoi neighbours) and RDF."""
+    """Median seconds per frame of freud's Voronoi, Hexatic (k = 6, Voronoi neighbours) and RDF, as freud's users run
+    them: one object of each reused for every frame (the RDF with ``reset=True``), after a first frame that warms
+    them up, in a periodic box padded by ``r_max`` + 1 on each side so that no sphere meets another's image."""
     import freud
 
     box = freud.box.Box.square(float(max(window[2] - window[0], window[3] - window[1])) + 2.0 * r_max + 2.0)
     centre = np.array([(window[0] + window[2]) / 2, (window[1] + window[3]) / 2])
     voronoi, hexatic = freud.locality.Voronoi(), freud.order.Hexatic(k=6)
-    started = time.perf_counter()
-    for points in frames:
+    rdf = freud.density.RDF(bins=bins, r_max=r_max)
+    costs = []
+    for index, points in enumerate([frames[0], *frames]):
+        started = time.perf_counter()
         system = (box, np.column_stack([points - centre, np.zeros(len(points))]))
         voronoi.compute(system)
         hexatic.compute(system=system, neighbors=voronoi.nlist)
-        freud.density.RDF(bins=bins, r_max=r_max).compute(system=system)
-    return (time.perf_counter() - started) / len(frames)
+        rdf.compute(system=system, reset=True)
+        if index:
+            costs.append(time.perf_counter() - started)
+    return statistics.median(costs)
 
 
 def freud_psi6_difference(points: np.ndarray, window: np.ndarray, r_max: float) -> float:
@@ -436,8 +531,10 @@ def freud_psi6_difference(points: np.ndarray, window: np.ndarray, r_max: float) 
     return float(np.max(np.abs(hexatic.particle_order[cells.kept] - cells.psi6[cells.kept])))
 
 
-def bench_metrics(repeats: int, frames: int) -> str:
-    """Run the structure-measure benchmarks and return the report as Markdown tables."""
+def bench_metrics(repeats: int, frames: int, error_frames: int, settled: bool = True) -> list[Table]:
+    """The structure-measure tables: every per-frame measure together against freud on ``frames`` frames, and the
+    standard error of the movie's ψ6 and class fractions against the frames averaged, up to ``error_frames`` (and the
+    time they take), on a movie of the settled steady state (``settled``) or of a short approach to it."""
     try:
         import freud  # noqa: F401
     except ImportError:
@@ -446,7 +543,8 @@ def bench_metrics(repeats: int, frames: int) -> str:
     cases = []
     scene, truth = window_truth(0.72, frames, None, ())
     width, height = scene.camera.sensor_px
-    cases.append(("paper window, φ = 0.72", truth[["frame", "particle", "x", "y"]], scene.diameter_px, width, height))
+    window_table = truth[["frame", "particle", "x", "y"]]
+    cases.append(("paper window, φ = 0.72", window_table, scene.diameter_px, width, height))
     cell, diameter, _ = cell_trajectories(frames)
     cell = cell.rename(columns={"sphere": "particle"})
     low = cell[["x", "y"]].min().to_numpy() - diameter
@@ -458,23 +556,12 @@ def bench_metrics(repeats: int, frames: int) -> str:
     square = square.assign(x=square.x - centre[0] + half - 0.5, y=square.y - centre[1] + half - 0.5)
     cases.append(("a square of the cell, φ = 0.80", square, diameter, 2 * half, 2 * half))
     cases.append(("whole paper cell, φ = 0.80", cell, diameter, side, side))
-    lines = [
-        f"## All per-frame measures together against freud (median of {repeats}, {frames} frames)",
-        "",
-        "| frames of | spheres analysed per frame | grainpipe ms per frame | freud ms per frame "
-        r"(Voronoi + ψ6 + g(r)) | speed-up | max \|Δψ6\| against freud |",
-        "|---|---|---|---|---|---|",
-    ]
-    for label, table, diameter_px, width, height in cases:
-        window_px = Window.of_frame(width, height)
+    rows = []
+    for label, table, diameter_px, width_px, height_px in cases:
+        window_px = Window.of_frame(width_px, height_px)
         margin = config.edge_margin_diameters
-        window = np.array([0.0, 0.0, width / diameter_px - 2 * margin, height / diameter_px - 2 * margin])
-        analysed = [
-            points
-            for points in (
-                (part[["x", "y"]].to_numpy() + 0.5) / diameter_px - margin for _, part in table.groupby("frame")
-            )
-        ]
+        window = np.array([0.0, 0.0, width_px / diameter_px - 2 * margin, height_px / diameter_px - 2 * margin])
+        analysed = [(part[["x", "y"]].to_numpy() + 0.5) / diameter_px - margin for _, part in table.groupby("frame")]
         analysed = [p[(p >= 0).all(axis=1) & (p[:, 0] <= window[2]) & (p[:, 1] <= window[3])] for p in analysed]
         r_max = min(config.gofr_max_diameters, 0.99 * min(window[2], window[3]))
         bins = round(r_max / config.gofr_bin_diameters)
@@ -485,17 +572,69 @@ def bench_metrics(repeats: int, frames: int) -> str:
             ours.append((time.perf_counter() - started) / len(analysed))
             theirs.append(freud_frame_cost(analysed, window, r_max, bins))
         ours_s, theirs_s = statistics.median(ours), statistics.median(theirs)
-        spheres = np.mean([len(points) for points in analysed])
-        difference = freud_psi6_difference(analysed[0], window, r_max)
-        lines.append(
-            f"| {label} | {spheres:.0f} | {1e3 * ours_s:.2f} | {1e3 * theirs_s:.2f} | {theirs_s / ours_s:.1f} | "
-            f"{difference:.1e} |"
+        rows.append(
+            {
+                "frames of": label,
+                "spheres analysed a frame": float(np.mean([len(points) for points in analysed])),
+                "grainpipe ms per frame": 1e3 * ours_s,
+                "freud ms per frame (Voronoi + ψ6 + g(r))": 1e3 * theirs_s,
+                "speed-up": theirs_s / ours_s,
+                "max |Δψ6| against freud": freud_psi6_difference(analysed[0], window, r_max),
+            }
         )
-    return "\n".join(lines) + "\n"
+    versus = Table(
+        "metrics_freud",
+        f"All per-frame measures together against freud (median of {repeats}, {frames} frames)",
+        pd.DataFrame(rows),
+        note="grainpipe's time covers everything `grainpipe metrics` computes (Voronoi cells in an open window, ζ and "
+        "its classes, ψ6, g(r) with its edge correction, g(D), the Lindemann ratios); freud's covers Voronoi cells, "
+        "ψ6 and g(r) only, in a periodic box padded to keep the window's spheres from their images, as its users run "
+        "it: one Voronoi, Hexatic and RDF object reused for every frame (the RDF with reset=True), timed after a "
+        "first frame that warms them up. A new RDF object each frame and the first call's set-up, timed in, made "
+        "freud several times slower in earlier reports than it is.",
+        formats={"max |Δψ6| against freud": ".1e"},
+    )
+    scene, truth = window_truth(0.72, error_frames, None, (), settled)
+    movie_table = truth[["frame", "particle", "x", "y"]]
+    rows = []
+    for count in sorted({max(2, error_frames // 2**k) for k in range(5)}):
+        part = movie_table[movie_table.frame < movie_table.frame.min() + count]
+        started = time.perf_counter()
+        result = measure(part, scene.diameter_px, Window.of_frame(width, height), config)
+        elapsed = time.perf_counter() - started
+        movie = result.movie_metrics.iloc[0]
+        rows.append(
+            {
+                "frames averaged": count,
+                "seconds": elapsed,
+                "ψ6 standard error": movie.psi6_err,
+                "class A standard error": movie.frac_a_err,
+                "class C standard error": movie.frac_c_err,
+            }
+        )
+    data = pd.DataFrame(rows)
+    errors = data[["ψ6 standard error", "class A standard error"]].max(axis=1).to_numpy()
+    if len(errors) > 1 and errors[-1] < errors[-2]:
+        needed = data["frames averaged"].iloc[-1] * (errors[-1] / 0.01) ** 2
+        scaling = (
+            f"From the longest movie, with errors falling as 1/√frames, ± 0.01 on both ψ6 and class A takes about "
+            f"{needed:.0f} frames ({needed / 840:.1f} s at 840 Hz)."
+        )
+    else:
+        scaling = (
+            "The errors still grow with the frames averaged: the movie is shorter than the time over which its frames "
+            "are correlated (or, in a quick report, not yet steady), and these errors are lower bounds."
+        )
+    averaged = Table(
+        "metrics_frames",
+        "The movie's standard errors against the frames averaged (paper window, φ = 0.72, 840 Hz)",
+        data,
+        note=f"{scaling} The errors account for the correlation of consecutive frames "
+        "(pipeline.metrics.correlated_error).",
+        tradeoff=Tradeoff("seconds", "ψ6 standard error", log_accuracy=True),
+    )
+    return [versus, averaged]
 
-
-QUICK_RUN = ("run.equilibration_min_s=0.02", "run.steady_tolerance=0.2", "run.freezing_rate_per_s=0.5")
-"""Overrides for a benchmark movie: its statistics do not matter, its cost does."""
 
 WIDE_VIEW = (
     "cell.radius_mm=70",
@@ -519,13 +658,16 @@ def camera_overrides(scene_name: str) -> tuple[str, ...]:
     return tuple(overrides)
 
 
-def bench_movie(scene_overrides: Sequence[str], frames: int, folder: Path) -> tuple[Scene, Any, Path]:
-    """Simulate and render a raw AVI of ``frames`` frames; returns the scene, the truth with CRLB, the movie's path."""
-    scene = load_scene(SCENES / "paper.toml", overrides=[*QUICK_RUN, *scene_overrides, f"run.frames={frames}"])
+def bench_movie(
+    scene_overrides: Sequence[str], frames: int, folder: Path, scene_name: str = "small"
+) -> tuple[Scene, Any, Path]:
+    """Simulate and render a raw AVI of ``frames`` frames of a shipped scene (the small cell: the paper's window);
+    returns the scene, the truth with CRLB, the movie's path."""
+    scene = load_scene(SCENES / f"{scene_name}.toml", overrides=[*QUICK_RUN, *scene_overrides, f"run.frames={frames}"])
     truth = simulate(scene).truth
     images: list[np.ndarray] = []
     truth = render_movie(truth, scene, images.append)
-    path = folder / f"{scene.camera.sensor_px[0]}_{scene.camera.look}.avi"
+    path = folder / f"{scene.name}_{scene.camera.sensor_px[0]}_{scene.camera.look}_{len(list(folder.iterdir()))}.avi"
     with MovieWriter(path, images[0].shape, images[0].dtype, scene.camera.fps) as movie:
         for image in images:
             movie.write(image)
@@ -549,10 +691,49 @@ def _locate_movie(path: Path, locate: Any, workers: int, frames: int) -> tuple[f
     return elapsed, pd.DataFrame({"frame": frame, "x": rows[:, 0], "y": rows[:, 1]})
 
 
-def _detect_methods(path: Path, diameter: float, length: int, defaults: dict, trackpy: Any) -> tuple[dict, int]:
-    """The methods ``bench detect`` times on one movie: name → (frame → rows, threads, frames to time), and how many
-    frames the slow ones are timed on. grainpipe's run as ``grainpipe detect`` does, on one thread per core (and the
-    default on one thread, for the ratio per core); trackpy on one, as its users run ``trackpy.locate``."""
+TRACKPY_DIAMETERS = (1.0, 0.9, 0.75)
+"""trackpy's ``diameter`` tried, as fractions of D (each made the odd integer above it)."""
+TRACKPY_SEPARATIONS = (0.8, 0.6, 0.5, 0.4, 0.3)
+"""trackpy's ``separation`` tried, as fractions of D."""
+
+
+def tune_trackpy(
+    frames: Sequence[np.ndarray], truth: pd.DataFrame, diameter: float, dark: bool, trackpy: Any
+) -> dict[str, Any]:
+    """The ``trackpy.locate`` settings that do best on ``frames`` (the movie's first frames, whose truth is given):
+    of :data:`TRACKPY_DIAMETERS` × :data:`TRACKPY_SEPARATIONS`, the highest recall × precision, then the smallest RMS
+    error; its default bandpass and ``percentile``, and ``invert`` for dark spheres. A user tunes by eye; this tunes
+    against the truth, so the anchor is at its best."""
+    height, width = frames[0].shape[:2]
+    first = int(truth.frame.min())
+    shown = truth[truth.frame < first + len(frames)]
+    best, best_score = None, None
+    for fraction in TRACKPY_DIAMETERS:
+        for separation in TRACKPY_SEPARATIONS:
+            settings = {"diameter": int(np.ceil(fraction * diameter)) | 1, "separation": separation * diameter}
+            found = pd.concat(
+                [
+                    trackpy.locate(frame, invert=dark, **settings)[["x", "y"]].assign(frame=first + index)
+                    for index, frame in enumerate(frames)
+                ],
+                ignore_index=True,
+            )
+            result = figures(match(found, shown, diameter, (height, width)), diameter, (height, width))
+            error = result.get("sigma_over_crlb_rms_x", np.inf)
+            score = (round(result["recall"] * result["precision"], 4), -error if np.isfinite(error) else -np.inf)
+            if best_score is None or score > best_score:
+                best, best_score = settings, score
+    assert best is not None
+    return {**best, "invert": dark}
+
+
+def _detect_methods(
+    path: Path, diameter: float, length: int, defaults: dict, truth: pd.DataFrame, trackpy: Any
+) -> tuple[dict, int, dict[str, Any]]:
+    """The methods ``bench detect`` times on one movie: name → (frame → rows, threads, frames to time), how many
+    frames the slow ones are timed on, and trackpy's settings (:func:`tune_trackpy`). grainpipe's run as ``grainpipe
+    detect`` does, on one thread per core (and the default on one thread, for the ratio per core); trackpy on one,
+    as its users run ``trackpy.locate``."""
     cores = default_workers()
     # The default as grainpipe detect decides it on the first frame: polarity, method, light and plate. Every
     # method is given the frames as detection prepares them (a back-lit movie inverted and divided by its light).
@@ -570,7 +751,6 @@ def _detect_methods(path: Path, diameter: float, length: int, defaults: dict, tr
         fitted = make_locator(build(DetectConfig, config, source="detect.toml"), first).locate_array
         return lambda frame: fitted(prepare(frame))
 
-    size = int(np.ceil(diameter)) | 1
     few = max(2, length // 8)
     methods = {
         f"grainpipe default ({chosen}), {cores} threads": (default, cores, length),
@@ -587,11 +767,11 @@ def _detect_methods(path: Path, diameter: float, length: int, defaults: dict, tr
         )
 
     dark = plan.attrs["polarity"] == "dark"
+    with open_movie(path, Selection(stop=2)) as movie:
+        tuned = tune_trackpy([frame for _, frame in movie], truth, diameter, dark, trackpy)
 
     def tracked(frame: np.ndarray) -> np.ndarray:
-        # Dark spheres as trackpy's users find them: invert=True.
-        found = trackpy.locate(frame, size, separation=int(0.8 * size), preprocess=True, invert=dark)
-        return found[["x", "y"]].to_numpy()
+        return trackpy.locate(frame, **tuned)[["x", "y"]].to_numpy()
 
     methods |= {
         f"grainpipe accurate, {cores} threads": (locator("accurate"), cores, few),
@@ -599,24 +779,55 @@ def _detect_methods(path: Path, diameter: float, length: int, defaults: dict, tr
         f"grainpipe radial-symmetry, {cores} threads": (locator("radial-symmetry"), cores, few),
         "trackpy.locate, 1 process": (tracked, 1, few),
     }
-    return methods, few
+    return methods, few, tuned
 
 
-def bench_detect(repeats: int, frames: int) -> str:
-    """Run the detection benchmarks and return the report as Markdown tables.
+NOISE_LEVELS = {
+    "shipped noise": (),
+    "2 × the noise": ("optics.particle_e=500.0", "optics.background_e=100.0", "camera.gain_dn_per_e=0.4"),
+    "4 × the noise": ("optics.particle_e=125.0", "optics.background_e=25.0", "camera.gain_dn_per_e=1.6"),
+}
+"""The paper window's exposure at three noise levels: the light cut by 4 and 16 with the gain raised to match, so
+that the frames' levels stay and the shot noise relative to the signal doubles and quadruples."""
+
+
+def _accuracy_row(name: str, rate: float, decode: float, trackpy_rate: float, result: dict) -> dict:
+    return {
+        "method": name,
+        "frames/s": rate,
+        "ms per frame": 1e3 / rate,
+        "ratio to decode": rate / decode,
+        "ratio to trackpy": rate / trackpy_rate,
+        "recall": result["recall"],
+        "precision": result["precision"],
+        # A method that matched no sphere has no error to show.
+        "σ/CRLB robust x": result.get("sigma_over_crlb_robust_x", np.nan),
+        "σ/CRLB robust y": result.get("sigma_over_crlb_robust_y", np.nan),
+        "σ/CRLB RMS x": result.get("sigma_over_crlb_rms_x", np.nan),
+        "σ/CRLB RMS y": result.get("sigma_over_crlb_rms_y", np.nan),
+    }
+
+
+BACKLIT = camera_overrides("backlit")
+
+
+def bench_detect(
+    repeats: int, frames: int, accuracy_frames: int, accuracy_phis: Sequence[float] = (0.50, 0.72, 0.80)
+) -> list[Table]:
+    """The detection tables.
 
     Every method decodes the movie with grainpipe's reader; grainpipe's methods run as ``grainpipe detect`` does,
     on one thread per core (and on one thread, for the ratio per core), trackpy on one. The paper window's movies
-    hold ``frames`` frames (840 by default: a second of the camera's, so that opening the file and filling the
-    threads weigh on the rate as they do on a recording, not as on a tenth of a second), the wide view's a tenth of
-    them (at least 2). The accurate, centroid and radial-symmetry methods and trackpy are timed on an eighth of a
-    movie's frames (at least 2): they are tens of times slower, and their rate is per frame. The
-    paper window is measured with the default (disk) look, with the specular look, for which the fast default
-    becomes the profile method (:func:`pipeline.detect.method_for_look`), and back-lit (``configs/scenes/backlit.toml``:
-    dark spheres on a vignetted back-light, inverted and divided by it). The default is what ``grainpipe detect``
-    decides on the movie's first frame (:func:`pipeline.detect.plan_detection`: polarity, method, light, plate),
-    timed on the frames as it prepares them. Where the default is the fast method, it is timed with its last steps
-    on every second row too (``fast_last_stride``: what their every row costs).
+    hold ``frames`` frames (840: a second of the camera's, so that opening the file and filling the threads weigh
+    on the rate as they do on a recording), the wide view's a tenth of them (at least 2). The accurate, centroid and
+    radial-symmetry methods and trackpy are timed on an eighth of a movie's frames (at least 2): they are tens of
+    times slower, and their rate is per frame. The paper window is measured with the default (disk) look, with the
+    specular look, for which the fast default becomes the profile method (:func:`pipeline.detect.method_for_look`),
+    and back-lit (``configs/scenes/backlit.toml``). The default is what ``grainpipe detect`` decides on the movie's
+    first frame (:func:`pipeline.detect.plan_detection`: polarity, method, light, plate), timed on the frames as it
+    prepares them; where it is the fast method, it is timed with its last steps on every second row too
+    (``fast_last_stride``: what their every row costs). A last table gives the default's and trackpy's accuracy at
+    each of ``accuracy_phis`` and three noise levels (:data:`NOISE_LEVELS`) on ``accuracy_frames`` frames each.
     """
     try:
         import trackpy
@@ -624,31 +835,22 @@ def bench_detect(repeats: int, frames: int) -> str:
         raise InputError("trackpy", "is needed as the benchmark's anchor: pip install -e '.[bench]'") from None
     trackpy.quiet()
     defaults = read_toml(SCENES.parent / "detect.toml")
-    lines = []
+    tables = []
     with tempfile.TemporaryDirectory() as folder:
         movies = (
-            ("paper window, φ = 0.72", ("particles.phi=0.72",)),
-            ("paper window, φ = 0.72, specular look", ("particles.phi=0.72", "camera.look=specular")),
-            ("paper window, φ = 0.72, back-lit", ("particles.phi=0.72", *camera_overrides("backlit"))),
-            ("wide view", WIDE_VIEW),
+            ("detect_disk", "paper window, φ = 0.72", ("particles.phi=0.72",)),
+            ("detect_specular", "paper window, φ = 0.72, specular", ("particles.phi=0.72", "camera.look=specular")),
+            ("detect_backlit", "paper window, φ = 0.72, back-lit", ("particles.phi=0.72", *BACKLIT)),
+            ("detect_wide", "wide view", WIDE_VIEW),
         )
-        for label, overrides in movies:
+        for key, label, overrides in movies:
             length = frames if overrides != WIDE_VIEW else max(2, frames // 10)
-            scene, truth, path = bench_movie(overrides, length, Path(folder))
+            scene_name = "paper" if overrides == WIDE_VIEW else "small"
+            scene, truth, path = bench_movie(overrides, length, Path(folder), scene_name)
             diameter = scene.diameter_px
             width, height = scene.camera.sensor_px
-
-            methods, few = _detect_methods(path, diameter, length, defaults, trackpy)
+            methods, few, tuned = _detect_methods(path, diameter, length, defaults, truth, trackpy)
             spheres = truth.groupby("frame").size().mean()
-            lines += [
-                f"## Detection, {label}: {width} × {height} px, {spheres:.0f} spheres recorded per frame "
-                f"(D = {diameter:.1f} px), {length} frames of an uncompressed 8-bit AVI (the accurate and model-free "
-                f"methods and trackpy: the first {few}), decoding included; median of {repeats}",
-                "",
-                "| method | frames/s | ratio to decode | ratio to trackpy | recall | precision "
-                "| σ / CRLB, robust (x, y) | σ / CRLB, RMS (x, y) |",
-                "|---|---|---|---|---|---|---|---|",
-            ]
             rates: dict[str, list[float]] = {"decode": []}
             found = {}
             for _ in range(repeats):
@@ -659,64 +861,311 @@ def bench_detect(repeats: int, frames: int) -> str:
                     found[name] = table
             decode = statistics.median(rates["decode"])
             trackpy_rate = statistics.median(rates["trackpy.locate, 1 process"])
-            lines.append(f"| grainpipe's reader alone (anchor) | {decode:.0f} | 1.00 | | | | | |")
+            rows = [{"method": "grainpipe's reader alone (anchor)", "frames/s": decode, "ms per frame": 1e3 / decode}]
             for name, (_, _, count) in methods.items():
-                rate = statistics.median(rates[name])
                 shown = truth[truth.frame < truth.frame.min() + count]
                 result = figures(match(found[name], shown, diameter, (height, width)), diameter, (height, width))
-                lines.append(
-                    f"| {name} | {rate:.1f} | {rate / decode:.3f} | {rate / trackpy_rate:.1f} | "
-                    f"{result['recall']:.5f} | {result['precision']:.5f} | "
-                    # A method that matched no sphere has no error to show.
-                    f"{result.get('sigma_over_crlb_robust_x', np.nan):.2f}, "
-                    f"{result.get('sigma_over_crlb_robust_y', np.nan):.2f} | "
-                    f"{result.get('sigma_over_crlb_rms_x', np.nan):.2f}, "
-                    f"{result.get('sigma_over_crlb_rms_y', np.nan):.2f} |"
+                rows.append(_accuracy_row(name, statistics.median(rates[name]), decode, trackpy_rate, result))
+            default = next(name for name in methods if name.startswith("grainpipe default") and "1 thread" not in name)
+            tables.append(
+                Table(
+                    key,
+                    f"Detection, {label}: {width} × {height} px, {spheres:.0f} spheres recorded a frame (D = "
+                    f"{diameter:.1f} px), {length} frames of an uncompressed 8-bit AVI (the accurate and model-free "
+                    f"methods and trackpy: the first {few}), decoding included; median of {repeats}",
+                    pd.DataFrame(rows),
+                    note="σ / CRLB is the error's spread over the Cramér–Rao bound, per axis: robust (1.4826 × the "
+                    "median absolute deviation) and RMS; 1 is the bound. trackpy.locate is tuned against the truth "
+                    "of the first two frames (synthetic.bench.tune_trackpy: diameter 0.75–1 D, separation 0.3–0.8 D, "
+                    f"the best recall × precision, then error): here diameter {tuned['diameter']} px, separation "
+                    f"{tuned['separation'] / diameter:.1f} D, invert={tuned['invert']}, its default bandpass.",
+                    tradeoff=Tradeoff("ms per frame", "σ/CRLB RMS x", default, log_accuracy=True),
+                    formats={"recall": ".5f", "precision": ".5f"},
                 )
-            lines.append("")
-    return "\n".join(lines)
+            )
+        tables.append(_detect_accuracy(accuracy_frames, accuracy_phis, Path(folder), defaults, trackpy))
+    return tables
 
 
-def _add_bench_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "what", choices=["simulate", "render", "detect", "link", "metrics"], help="which stage to measure"
+def _detect_accuracy(frames: int, phis: Sequence[float], folder: Path, defaults: dict, trackpy: Any) -> Table:
+    """The default's and trackpy's recall, precision and σ / CRLB at each φ of ``phis`` and three noise levels."""
+    rows = []
+    for phi in phis:
+        for level, overrides in NOISE_LEVELS.items():
+            scene, truth, path = bench_movie((f"particles.phi={phi}", *overrides), frames, folder)
+            diameter = scene.diameter_px
+            width, height = scene.camera.sensor_px
+            methods, _, _ = _detect_methods(path, diameter, frames, defaults, truth, trackpy)
+            for name in (next(iter(methods)), "trackpy.locate, 1 process"):
+                locate, workers, _ = methods[name]
+                elapsed, table = _locate_movie(path, locate, workers, frames)
+                result = figures(match(table, truth, diameter, (height, width)), diameter, (height, width))
+                rows.append(
+                    {
+                        "movie": f"φ = {phi:.2f}, {level}, {name.split(',')[0]}",
+                        "φ": phi,
+                        "noise": level,
+                        **_accuracy_row(name, frames / elapsed, np.nan, np.nan, result),
+                    }
+                )
+    data = pd.DataFrame(rows).drop(columns=["ratio to decode", "ratio to trackpy"])
+    return Table(
+        "detect_noise",
+        f"Detection accuracy of the default and of trackpy at φ = {', '.join(f'{phi:.2f}' for phi in phis)} and "
+        f"three noise levels (paper window, {frames} frames each)",
+        data,
+        note="The noise levels keep the frames' levels and cut the light by 4 and 16 (the gain raised to match).",
+        tradeoff=Tradeoff("ms per frame", "σ/CRLB RMS x", group="noise", log_accuracy=True),
+        formats={"recall": ".5f", "precision": ".5f"},
     )
-    parser.add_argument("--repeats", type=int, default=5, help="interleaved repeats; medians are reported (default 5)")
-    parser.add_argument("--steps", type=int, default=200, help="physics steps per timing (default 200)")
-    parser.add_argument(
-        "--frames",
-        type=int,
-        help="frames simulated per run (default 84; detect: 840 of the paper window, a tenth of them of the wide view)",
+
+
+def timed_command(command: Sequence[str]) -> tuple[float, float]:
+    """Wall seconds and peak resident memory (MB) of one command run to its end; a failure is an error.
+
+    The peak is the child's ``VmHWM`` read from ``/proc`` every few milliseconds while it runs (``ru_maxrss`` of a
+    child would not do: Linux carries the parent's peak across ``fork`` and ``exec``); NaN where ``/proc`` is not."""
+    status = Path("/proc")
+    errors = tempfile.TemporaryFile()
+    started = time.perf_counter()
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=errors)
+    peak_kb = math.nan
+    while process.poll() is None:
+        try:
+            text = (status / str(process.pid) / "status").read_text()
+            line = next(line for line in text.splitlines() if line.startswith("VmHWM:"))
+            peak_kb = float(line.split()[1]) if math.isnan(peak_kb) else max(peak_kb, float(line.split()[1]))
+        except (OSError, StopIteration):
+            pass
+        time.sleep(0.005)
+    elapsed = time.perf_counter() - started
+    errors.seek(0)
+    stderr = errors.read().decode(errors="replace")
+    errors.close()
+    if process.returncode:
+        last = stderr.strip().splitlines()[-1] if stderr.strip() else f"exit status {process.returncode}"
+        raise InputError(command[0], f"{' '.join(command[1:3])} failed: {last}")
+    return elapsed, peak_kb / 1024.0
+
+
+def chain_movie(frames: int, folder: Path) -> tuple[Path, float]:
+    """The camera's movie of ``frames`` frames: the paper window at φ = 0.72 (simulated in the small cell), the
+    default look, a raw AVI; and D in px."""
+    scene = load_scene(SCENES / "small.toml", overrides=[*QUICK_RUN, "particles.phi=0.72", f"run.frames={frames}"])
+    truth = simulate(scene).truth
+    path = folder / f"chain_{frames}.avi"
+    with MovieWriter(path, tuple(reversed(scene.camera.sensor_px)), np.uint8, scene.camera.fps) as movie:
+        render_movie(truth, scene, movie.write, with_crlb=False)
+    return path, scene.diameter_px
+
+
+LONG_MOVIE_FRAMES = 840
+"""Movies longer than this are timed once, through ``grainpipe run`` with D given only."""
+
+
+def bench_chain(repeats: int, lengths: Sequence[int], grainpipe: Sequence[str]) -> list[Table]:
+    """The chain as a user runs it: whole commands, start-up included, on the camera's movies of each length.
+
+    ``grainpipe run`` (detect → link → metrics in one process), with D given and estimated, and the three commands
+    one after the other, against the raw decode of the same file in this process (the anchor) and the camera's
+    840 frames/s; with each command's peak memory (movies longer than :data:`LONG_MOVIE_FRAMES`: ``grainpipe run``
+    with D given, once). ``grainpipe`` is the command line to time (another install's
+    ``grainpipe`` executable, to compare)."""
+    start_rows = []
+    for label, arguments in (("grainpipe --help", ["--help"]), ("grainpipe detect --help", ["detect", "--help"])):
+        runs = [timed_command([*grainpipe, *arguments]) for _ in range(repeats)]
+        start_rows.append({"command": label, "seconds": statistics.median(run[0] for run in runs)})
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        base = Path(folder)
+        parts = None
+        for frames in lengths:
+            movie, diameter = chain_movie(frames, base)
+            if frames == min(lengths, key=lambda n: abs(n - 840)):
+                parts = _chain_parts(repeats, movie, diameter, frames)
+            run_file = base / "run.h5"
+            decode = statistics.median(reader_rate(movie) for _ in range(repeats))
+            given = ["--diameter-px", f"{diameter}"]
+            commands = {
+                "grainpipe run, D given": [[*grainpipe, "run", str(movie), "-o", str(run_file), "--quiet", *given]],
+                "grainpipe run, D estimated": [[*grainpipe, "run", str(movie), "-o", str(run_file), "--quiet"]],
+                "detect, link, metrics (three commands), D given": [
+                    [*grainpipe, "detect", str(movie), "-o", str(run_file), "--quiet", *given],
+                    [*grainpipe, "link", str(run_file), "--quiet"],
+                    [*grainpipe, "metrics", str(run_file), "--quiet"],
+                ],
+            }
+            long = frames > LONG_MOVIE_FRAMES
+            if long:
+                # A long movie's run is timed once, D given: its wall time is tens of seconds, and noise hits it less.
+                commands = {"grainpipe run, D given": commands["grainpipe run, D given"]}
+            rows.append(
+                {
+                    "what": f"raw decode (anchor), {frames} frames",
+                    "frames": frames,
+                    "wall s": frames / decode,
+                    "frames/s": decode,
+                    "ratio to the camera": decode / 840.0,
+                    "peak memory (MB)": np.nan,
+                }
+            )
+            for label, steps in commands.items():
+                walls, peaks = [], []
+                for _ in range(1 if long else repeats):
+                    run_file.unlink(missing_ok=True)
+                    measured = [timed_command(step) for step in steps]
+                    walls.append(sum(wall for wall, _ in measured))
+                    peaks.append(max(peak for _, peak in measured))
+                wall = statistics.median(walls)
+                rows.append(
+                    {
+                        "what": f"{label}, {frames} frames",
+                        "frames": frames,
+                        "wall s": wall,
+                        "frames/s": frames / wall,
+                        "ratio to the camera": frames / wall / 840.0,
+                        "peak memory (MB)": max(peaks),
+                    }
+                )
+    chain = Table(
+        "chain",
+        f"The chain as a user runs it: the camera's movies (paper window, φ = 0.72, raw AVI), whole commands with "
+        f"their start-up, on {os.cpu_count()} cores; median of {repeats}",
+        pd.DataFrame(rows),
+        note="The camera records 840 frames/s: a ratio of 1 keeps up with it. The goal is the one-second movie "
+        "(840 frames) in at most 1.5 s and 840 frames/s on long movies.",
+        tradeoff=Tradeoff("frames", "wall s", log_accuracy=True),
     )
-    parser.add_argument("-o", "--output", metavar="FILE.md", help="also write the report to this file")
+    startup = Table("startup", f"Start-up: commands that do no work; median of {repeats}", pd.DataFrame(start_rows))
+    return [chain, startup, parts]
 
 
-def _run_bench(args: argparse.Namespace) -> int:
-    if args.frames is None:
-        args.frames = 840 if args.what == "detect" else 84
-    for name in ("repeats", "steps", "frames"):
-        if getattr(args, name) < 1:
-            raise InputError(f"--{name}", "must be at least 1")
-    if args.what == "render":
-        report = bench_render(args.repeats, args.frames)
-    elif args.what == "detect":
-        report = bench_detect(args.repeats, args.frames)
-    elif args.what == "link":
-        report = bench_link(args.repeats, args.frames)
-    elif args.what == "metrics":
-        report = bench_metrics(args.repeats, args.frames)
-    else:
-        report = bench_simulate(args.repeats, args.steps, args.frames)
-    print(report, end="")
-    if args.output:
-        Path(args.output).write_text(report, encoding="utf-8")
+def _chain_parts(repeats: int, movie: Path, diameter: float, frames: int) -> Table:
+    """Where ``grainpipe run``'s time goes on the camera's movie of ``frames`` frames: the interpreter, the imports,
+    and each step in this process (whose kernels are compiled and loaded already), D given."""
+    python = [sys.executable, "-c"]
+    config = build(MetricsConfig, read_toml(SCENES.parent / "metrics.toml"), source="metrics.toml")
+    rows: dict[str, list[float]] = {}
+
+    def add(label: str, seconds: float) -> None:
+        rows.setdefault(label, []).append(seconds)
+
+    with tempfile.TemporaryDirectory() as folder:
+        for _ in range(repeats):
+            bare = timed_command([*python, "pass"])[0]
+            add("Python start-up", bare)
+            add("imports of grainpipe run", timed_command([*python, "import pipeline.chain, pipeline.store"])[0] - bare)
+            started = time.perf_counter()
+            plan = plan_detection(movie, diameter_px=diameter, look_check=False)
+            add("first-frame decisions (polarity, look, light, plate map)", time.perf_counter() - started)
+            started = time.perf_counter()
+            with plan.movie:
+                table = pd.concat(list(plan.chunks()), ignore_index=True)
+            label = f"detecting {frames} frames ({default_workers()} threads, decoding included)"
+            add(label, time.perf_counter() - started)
+            started = time.perf_counter()
+            tracks = link_detections(table, diameter_px=diameter, fps=840.0)
+            add(f"linking {frames} frames", time.perf_counter() - started)
+            started = time.perf_counter()
+            measure(tracks.table, diameter, tuple(plan.attrs["frame_px"]), config)
+            add(f"measuring {frames} frames", time.perf_counter() - started)
+            run_file = Path(folder) / "parts.h5"
+            run_file.unlink(missing_ok=True)
+            started = time.perf_counter()
+            write_stage(run_file, "detections", {"detections": table}, attrs=plan.attrs)
+            write_stage(run_file, "tracks", {"tracks": tracks.table}, attrs={})
+            add("writing the run file", time.perf_counter() - started)
+    data = pd.DataFrame([{"part": label, "seconds": statistics.median(values)} for label, values in rows.items()])
+    data["share of the parts"] = data["seconds"] / data["seconds"].sum()
+    return Table(
+        "chain_parts",
+        f"Where grainpipe run's time goes on the camera's {frames}-frame movie, D given; median of {repeats}",
+        data,
+        note="The steps are timed in one process whose compiled kernels are already loaded; a new process also loads "
+        "them from Numba's cache, the difference between the sum here and the chain's wall time above.",
+        formats={"share of the parts": ".3f"},
+    )
+
+
+STAGES = ("simulate", "render", "detect", "link", "metrics", "chain")
+
+
+@dataclass(frozen=True)
+class BenchSize:
+    """How much each stage's benchmark measures: the full report, or the quick one (``--quick``)."""
+
+    repeats: int
+    steps: int
+    simulated_frames: int
+    rendered_frames: int
+    detected_frames: int
+    accuracy_frames: int
+    accuracy_phis: tuple[float, ...]
+    linked_frames: int
+    measured_frames: int
+    error_frames: int
+    settled_errors: bool
+    chain_lengths: tuple[int, ...]
+    chain_repeats: int
+
+
+FULL = BenchSize(3, 200, 84, 84, 840, 40, (0.50, 0.72, 0.80), 84, 84, 840, True, (84, 840, 8400), 3)
+QUICK = BenchSize(2, 50, 12, 20, 42, 6, (0.72,), 16, 24, 168, False, (840,), 1)
+
+
+def stage_tables(stage: str, size: BenchSize, grainpipe: Sequence[str]) -> list[Table]:
+    """The tables of one stage's benchmark at ``size``."""
+    if stage == "simulate":
+        return bench_simulate(size.repeats, size.steps, size.simulated_frames)
+    if stage == "render":
+        return bench_render(size.repeats, size.rendered_frames)
+    if stage == "detect":
+        return bench_detect(size.repeats, size.detected_frames, size.accuracy_frames, size.accuracy_phis)
+    if stage == "link":
+        return bench_link(size.repeats, size.linked_frames)
+    if stage == "metrics":
+        return bench_metrics(size.repeats, size.measured_frames, size.error_frames, size.settled_errors)
+    return bench_chain(size.chain_repeats, size.chain_lengths, grainpipe)
+
+
+def run_bench(args: argparse.Namespace) -> int:
+    """``grainpipe bench`` (its arguments: :mod:`synthetic.commands`)."""
+    folder = Path(args.output)
+    if folder.exists() and not folder.is_dir():
+        raise InputError(folder, "is a file; give a folder for the report")
+    if args.compare and not (Path(args.compare) / "REPORT.md").is_file():
+        raise InputError(args.compare, "holds no benchmark report (REPORT.md) to compare with")
+    size = QUICK if args.quick else FULL
+    if args.repeats is not None:
+        if args.repeats < 1:
+            raise InputError("--repeats", f"must be at least 1, not {args.repeats}")
+        size = dataclasses.replace(size, repeats=args.repeats, chain_repeats=args.repeats)
+    grainpipe = shlex.split(args.grainpipe) if args.grainpipe else [sys.executable, "-c", CLI_ENTRY]
+    stages = args.stages or list(STAGES)
+    unknown = [stage for stage in stages if stage not in STAGES]
+    if unknown:
+        raise InputError(unknown[0], f"is not a stage to measure ({', '.join(STAGES)})")
+    folder.mkdir(parents=True, exist_ok=True)
+    sections = []
+    started = time.perf_counter()
+    for stage in stages:
+        stage_started = time.perf_counter()
+        sections.append((stage, stage_tables(stage, size, grainpipe)))
+        if not args.quiet:
+            print(f"bench {stage}: {time.perf_counter() - stage_started:.0f} s", file=sys.stderr)
+    heading = (
+        f"grainpipe {__version__} benchmark report ({'quick' if args.quick else 'full'}): {os.cpu_count()} cores, "
+        f"{platform.python_implementation()} {platform.python_version()}, {time.strftime('%Y-%m-%d')}, "
+        f"{time.perf_counter() - started:.0f} s"
+    )
+    written = write_report(folder, heading, sections)
+    if not args.quiet:
+        print(f"wrote {len(written)} files to {folder}: {folder / 'REPORT.md'}")
+    if args.compare:
+        for line in compare(folder, Path(args.compare)):
+            print(line)
     return 0
 
 
-BENCH = Command(
-    "bench",
-    "measure what accuracy costs in time (medians, as ratios to an anchor timed in the same run)",
-    _add_bench_arguments,
-    _run_bench,
-    takes_config=False,
-)
+CLI_ENTRY = "from pipeline.cli import entry; entry()"
+"""What the ``grainpipe`` console script runs: the chain is timed through it, start-up included."""

@@ -95,7 +95,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"grainpipe {args.command}: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"grainpipe {args.command}: interrupted; files already written are unchanged", file=sys.stderr)
+        resume = "; grainpipe detect --resume goes on from its last committed chunk" if args.command == "detect" else ""
+        print(f"grainpipe {args.command}: interrupted; files already written are unchanged{resume}", file=sys.stderr)
         return 130
     return int(status or 0)
 

@@ -9,6 +9,7 @@ once.
 from __future__ import annotations
 
 import argparse
+import itertools
 import re
 import sys
 from pathlib import Path
@@ -80,6 +81,11 @@ def _add_detect_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("-o", "--output", required=True, metavar="RUN.h5", help="run file to write (or add to)")
     _add_detection_options(parser)
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted detection into RUN.h5 from its last committed chunk (kept in RUN.h5.partial/)",
+    )
 
 
 def _add_detection_options(parser: argparse.ArgumentParser) -> None:
@@ -130,6 +136,7 @@ def _run_detect(args: argparse.Namespace) -> int:
 def _detect_into(target: Path, args: argparse.Namespace, settings: dict, source: str) -> None:
     """Detect ``args.movie`` into the run file ``target`` (streamed), saying its notes and a summary."""
     from pipeline.detect import plan_detection
+    from pipeline.partial import PartialDetection, committed
     from pipeline.readers import parse_frames
     from pipeline.store import StreamedTable, file_fingerprint, write_stage
 
@@ -149,15 +156,27 @@ def _detect_into(target: Path, args: argparse.Namespace, settings: dict, source:
     with plan.movie:
         say_notes(plan.notes, args)
         fingerprint = file_fingerprint(args.movie) if Path(args.movie).is_file() else {}
+        config_toml = to_toml(to_mapping(plan.config))
+        partial = PartialDetection(target, {**plan.attrs, **fingerprint, "config": config_toml})
+        done: list = []
+        if getattr(args, "resume", False):
+            done, plan.detected_frames, plan.detected_rows = partial.resumed()
+            if not args.quiet:
+                print(f"note: resuming after frame {plan.detected_frames} of the selection", file=sys.stderr)
+        else:
+            partial.start()
+        fresh = plan.chunks(args.workers, progress_of(args, "detect"), skip=plan.detected_frames)
+        chunks = itertools.chain(done, committed(fresh, partial, lambda: plan.detected_frames))
         write_stage(
             target,
             "detections",
-            {"detections": StreamedTable(plan.chunks(args.workers, progress_of(args, "detect")))},
+            {"detections": StreamedTable(chunks)},
             attrs={**plan.attrs, **fingerprint},
-            config_toml=to_toml(to_mapping(plan.config)),
+            config_toml=config_toml,
             late_attrs=lambda: {"detected_frames": plan.detected_frames},
             images={"first_frame": plan.first_frame},
         )
+    partial.discard()
     if plan.broken:
         problem = (
             f"{plan.broken.problem}; the detections of the {plan.detected_frames} frames before it are in {target}"

@@ -253,15 +253,16 @@ class _VideoReader(MovieReader):
 
 class _TiffReader(MovieReader):
     def __init__(self, path: Path) -> None:
+        # tifffile raises many types for damaged files (struct.error for a header cut short, say).
         try:
             self._tiff = tifffile.TiffFile(path)
-        except (tifffile.TiffFileError, ValueError, OSError) as error:
+        except Exception as error:
             raise InputError(path, f"is not a readable TIFF ({error})") from None
         try:
             first = self._tiff.pages[0]
             shape, dtype = first.shape, first.dtype
             count = len(self._tiff.pages)
-        except (tifffile.TiffFileError, ValueError, IndexError, OSError) as error:
+        except Exception as error:
             self._tiff.close()
             raise InputError(path, f"is not a readable TIFF ({error})") from None
         colour = len(shape) == 3

@@ -54,7 +54,7 @@ from pipeline.metrics import MetricsConfig, Window, measure, voronoi_cells
 from pipeline.parallel import default_workers, ordered_map
 from pipeline.particle_model import build_templates, draw_sphere
 from pipeline.readers import MappedMovie, Selection, open_movie
-from pipeline.store import write_stage
+from pipeline.store import atomic_file, write_stage
 from synthetic.movie import MovieWriter
 from synthetic.render import Camera, look_for, render_movie
 from synthetic.report import Table, Tradeoff, compare, write_report
@@ -1033,8 +1033,12 @@ def bench_chain(repeats: int, lengths: Sequence[int], grainpipe: Sequence[str]) 
         f"their start-up, on {os.cpu_count()} cores; median of {repeats}",
         pd.DataFrame(rows),
         note="The camera records 840 frames/s: a ratio of 1 keeps up with it. The goal is the one-second movie "
-        "(840 frames) in at most 1.5 s and 840 frames/s on long movies.",
-        tradeoff=Tradeoff("frames", "wall s", log_accuracy=True),
+        "(840 frames) in at most 1.5 s and 840 frames/s on long movies. "
+        + (
+            "The commands timed are another installation's (--grainpipe)."
+            if list(grainpipe) != [sys.executable, "-c", CLI_ENTRY]
+            else "The commands timed are this installation's."
+        ),
     )
     startup = Table("startup", f"Start-up: commands that do no work; median of {repeats}", pd.DataFrame(start_rows))
     return [chain, startup, parts]
@@ -1162,7 +1166,11 @@ def run_bench(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(f"wrote {len(written)} files to {folder}: {folder / 'REPORT.md'}")
     if args.compare:
-        for line in compare(folder, Path(args.compare)):
+        lines = compare(folder, Path(args.compare))
+        with atomic_file(folder / "COMPARE.md") as temporary:
+            text = [f"# Each figure of this report as a ratio to the one in {args.compare}", ""]
+            Path(temporary).write_text("\n".join([*text, *(f"- {line}" for line in lines)]) + "\n", encoding="utf-8")
+        for line in lines:
             print(line)
     return 0
 

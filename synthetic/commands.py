@@ -63,7 +63,11 @@ def _add_bench_arguments(parser: argparse.ArgumentParser) -> None:
         "-o", "--output", required=True, metavar="DIR", help="folder for REPORT.md, a CSV per table and the plots"
     )
     parser.add_argument("--quick", action="store_true", help="a smaller run of every table (minutes, not tens)")
-    parser.add_argument("--compare", metavar="DIR", help="an earlier report: print each figure's ratio to it")
+    parser.add_argument(
+        "--compare",
+        metavar="EARLIER",
+        help="an earlier report: each figure's ratio to it, printed and kept in COMPARE.md",
+    )
     parser.add_argument("--repeats", type=int, help="interleaved repeats; medians are reported (default 3, quick 2)")
     parser.add_argument(
         "--grainpipe",

@@ -85,11 +85,14 @@ class DetectionPlan:
         workers: int | None = None,
         progress: Callable[[Iterable, int], Iterable] | None = None,
         rows_per_chunk: int | None = None,
+        skip: int = 0,
     ) -> Iterator[pd.DataFrame]:
         """The detections table in chunks of about ``rows_per_chunk`` rows, frames in order, detected on
         ``workers`` threads (default one per core); the last chunk may be empty. ``progress`` wraps the iterator
-        of detected frames (``progress(iterable, total)``, a progress bar). A movie that breaks part-way ends the
-        table at the last good frame and is kept in :attr:`broken`."""
+        of detected frames (``progress(iterable, total)``, a progress bar). The first ``skip`` frames of the
+        selection are left out (detected already, by a run that was interrupted: they count in
+        :attr:`detected_frames` only if the caller adds them). A movie that breaks part-way ends the table at the
+        last good frame and is kept in :attr:`broken`."""
         offset = self.offset
         rows_per_chunk = rows_per_chunk or ROWS_PER_CHUNK
 
@@ -100,9 +103,10 @@ class DetectionPlan:
         found: list[np.ndarray] = []
         indices: list[np.ndarray] = []
         pending = 0
-        frames = ordered_map(locate, self.movie, workers)
+        first = self.movie.selection.start + skip
+        frames = ordered_map(locate, self.movie.read(first, first + len(self.movie) - skip), workers)
         try:
-            for index, rows in progress(frames, len(self.movie)) if progress else frames:
+            for index, rows in progress(frames, len(self.movie) - skip) if progress else frames:
                 found.append(rows)
                 indices.append(np.full(len(rows), index, dtype=np.int64))
                 self.detected_frames += 1

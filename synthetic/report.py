@@ -96,7 +96,7 @@ def plot_tradeoff(table: Table, path: Path) -> None:
     assert spec is not None
     frame = table.data
     label_column = frame.columns[0]
-    figure, axes = plt.subplots(figsize=(6.4, 4.4), dpi=110)
+    figure, axes = plt.subplots(figsize=(8.0, 5.0), dpi=110)
     groups = frame.groupby(spec.group, sort=False) if spec.group else [(None, frame)]
     for name, part in groups:
         cost = part[spec.cost].to_numpy(dtype=float)
@@ -111,10 +111,14 @@ def plot_tradeoff(table: Table, path: Path) -> None:
         if spec.default is not None:
             chosen = part[label_column].astype(str) == spec.default
             axes.plot(cost[chosen], accuracy[chosen], "o", ms=13, mfc="none", mec="black", label=None)
+    from matplotlib.ticker import NullFormatter
+
     if spec.log_cost:
         axes.set_xscale("log")
+        axes.xaxis.set_minor_formatter(NullFormatter())  # the minor ticks' labels overlap over less than a decade
     if spec.log_accuracy:
         axes.set_yscale("log")
+        axes.yaxis.set_minor_formatter(NullFormatter())
     axes.set_xlabel(spec.cost)
     axes.set_ylabel(spec.accuracy)
     axes.set_title(table.title if len(table.title) < 70 else table.title[:67] + "…", fontsize=9)

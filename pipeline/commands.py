@@ -163,8 +163,12 @@ def _detect_into(target: Path, args: argparse.Namespace, settings: dict, source:
             done, plan.detected_frames, plan.detected_rows = partial.resumed()
             if not args.quiet:
                 print(f"note: resuming after frame {plan.detected_frames} of the selection", file=sys.stderr)
-        else:
-            partial.start()
+        elif partial.start() and not args.quiet:
+            print(
+                f"note: the chunks an interrupted detection left in {partial.folder} were removed and detection "
+                "starts again (--resume continues an interrupted detection)",
+                file=sys.stderr,
+            )
         fresh = plan.chunks(args.workers, progress_of(args, "detect"), skip=plan.detected_frames)
         chunks = itertools.chain(done, committed(fresh, partial, lambda: plan.detected_frames))
         write_stage(

@@ -100,11 +100,14 @@ class PartialDetection:
         self._count = len(chunks)
         return chunks, frames, rows
 
-    def start(self) -> None:
-        """Begin a new run: whatever an earlier one left is removed, and the key is written."""
+    def start(self) -> bool:
+        """Begin a new run: whatever an earlier one left is removed, and the key is written. Returns whether an
+        interrupted run's chunks were removed."""
+        earlier = any(self.folder.glob("chunk_*.npz")) if self.folder.is_dir() else False
         self.discard()
         self.folder.mkdir(parents=True)
         self._write_key()
+        return earlier
 
     def commit(self, chunk: pd.DataFrame, frames_done: int) -> None:
         """Keep one more chunk, which ends with frame ``frames_done`` − 1 of the selection (a whole file, renamed

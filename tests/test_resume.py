@@ -89,6 +89,10 @@ def test_resume_refuses_another_configuration_and_nothing_to_resume(movie, tmp_p
     error = capsys.readouterr().err
     assert error.count("\n") == 1 and "another movie or configuration" in error and "config" in error
     assert len(list(partial_folder(target).glob("chunk_*.npz"))) == 2, "a refused resume must keep the chunks"
+    # Without --resume the chunks are removed, and the user is told so.
+    assert main(["detect", str(avi), "-o", str(target)]) == 0
+    assert "were removed and detection starts again" in capsys.readouterr().err
+    assert not partial_folder(target).exists()
 
 
 def test_an_interrupted_detection_keeps_an_existing_run_file(movie, tmp_path, monkeypatch, small_chunks):

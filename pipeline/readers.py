@@ -22,6 +22,7 @@ lost to the caller.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import re
 import struct
@@ -121,7 +122,7 @@ class MovieReader(ABC):
     def __init__(self, path: Path, frame_count: int, shape: tuple[int, int], dtype: np.dtype, colour: bool) -> None:
         self.path = path
         self.frame_count = frame_count
-        self.full_shape = shape
+        self.full_shape = (int(shape[0]), int(shape[1]))
         self.dtype = np.dtype(dtype)
         self.colour = colour
         self.selection = Selection()
@@ -161,6 +162,8 @@ class MovieReader(ABC):
         rows = slice(*self.selection.rows) if self.selection.rows else slice(None)
         columns = slice(*self.selection.columns) if self.selection.columns else slice(None)
         for index, frame in self._frames(start, stop):
+            if frame.shape != self.full_shape:  # a damaged frame that decodes to something else
+                raise MovieBroken(self.path, index, f"the frame is {frame.shape}, not the movie's {self.full_shape}")
             yield index, frame[rows, columns]
 
     def first_frame(self) -> np.ndarray:
@@ -265,6 +268,9 @@ class _TiffReader(MovieReader):
         except Exception as error:
             self._tiff.close()
             raise InputError(path, f"is not a readable TIFF ({error})") from None
+        if not all(isinstance(extent, (int, np.integer)) and extent > 0 for extent in shape):
+            self._tiff.close()
+            raise InputError(path, f"is a damaged TIFF (its first page's shape is {shape})")
         colour = len(shape) == 3
         # RGB(A) pages hold their samples last (YXS) or, stored in separate planes, first (SYX).
         self._planar = colour and first.axes.startswith("S")
@@ -273,6 +279,7 @@ class _TiffReader(MovieReader):
             self._tiff.close()
             raise InputError(path, f"holds {dtype} pages of shape {shape}; frames must be 8- or 16-bit grey or RGB")
         super().__init__(path, count, shape[1:] if self._planar else shape[:2], dtype, colour)
+        self._page_shape = shape
         self._resources.append(self._tiff)
 
     def _frames(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
@@ -282,9 +289,23 @@ class _TiffReader(MovieReader):
             except Exception as error:  # tifffile raises many types for damaged pages
                 problem = f"the page cannot be read: the file is truncated or damaged ({type(error).__name__})"
                 raise MovieBroken(self.path, index, problem) from None
+            if frame.shape != self._page_shape or frame.dtype != self.dtype:
+                problem = f"the page is {frame.dtype} {frame.shape}, not the first page's: the file is damaged"
+                raise MovieBroken(self.path, index, problem)
             if frame.ndim == 3:
                 frame = _grey(np.ascontiguousarray(np.moveaxis(frame, 0, -1)) if self._planar else frame, "rgb")
             yield index, frame
+
+
+def _stored_fraction(dataset: h5py.Dataset) -> float:
+    """The fraction of a dataset's elements that were ever written (HDF5 fills the rest with zeros on reading): of
+    its chunks for a chunked one, of its bytes for a contiguous one; 1 for an empty one."""
+    if dataset.size == 0:
+        return 1.0
+    if dataset.chunks is None:
+        return min(1.0, dataset.id.get_storage_size() / (dataset.size * dataset.dtype.itemsize))
+    grid = math.prod(-(-extent // chunk) for extent, chunk in zip(dataset.shape, dataset.chunks, strict=True))
+    return min(1.0, dataset.id.get_num_chunks() / grid)
 
 
 class _Hdf5Reader(MovieReader):
@@ -293,25 +314,42 @@ class _Hdf5Reader(MovieReader):
             self._file = h5py.File(path, "r")
         except OSError:
             raise InputError(path, "is not a readable HDF5 file") from None
-        stacks = [name for name, item in self._file.items() if isinstance(item, h5py.Dataset) and item.ndim == 3]
-        name = "frames" if "frames" in stacks else (stacks[0] if len(stacks) == 1 else None)
+        try:
+            stacks = [name for name, item in self._file.items() if isinstance(item, h5py.Dataset) and item.ndim == 3]
+            name = "frames" if "frames" in stacks else (stacks[0] if len(stacks) == 1 else None)
+            if name is not None:
+                self._frames_set = self._file[name]
+                count, height, width = self._frames_set.shape
+                stored = _stored_fraction(self._frames_set)
+                known = {
+                    key: float(self._frames_set.attrs[key])
+                    for key in ("fps", "diameter_px", "mm_per_px")
+                    if key in self._frames_set.attrs
+                }
+        except Exception as error:  # h5py raises OSError, RuntimeError, KeyError … for damaged metadata
+            self._file.close()
+            reason = str(error).split("(")[-1].rstrip(")") or type(error).__name__
+            raise InputError(path, f"is a damaged HDF5 file ({reason})") from None
         if name is None:
             self._file.close()
             raise InputError(path, "has no frame stack (a 3-D dataset named 'frames', or a single 3-D dataset)")
-        self._frames_set = self._file[name]
-        count, height, width = self._frames_set.shape
+        if stored < 1.0:
+            self._file.close()
+            raise InputError(
+                path,
+                f"is incomplete: its frame stack holds {count} frames by its shape, but only {stored:.1%} of them "
+                "were ever written (a copy cut short, or a damaged file)",
+            )
         super().__init__(path, count, (height, width), self._frames_set.dtype, False)
         self._resources.append(self._file)
-        for key in ("fps", "diameter_px", "mm_per_px"):
-            if key in self._frames_set.attrs:
-                self.attrs[key] = float(self._frames_set.attrs[key])
+        self.attrs.update(known)
 
     def _frames(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
         for index in range(start, stop):
             try:
                 frame = self._frames_set[index]
-            except OSError:
-                raise MovieBroken(self.path, index, "the frame cannot be read") from None
+            except Exception:  # h5py raises several types for a damaged chunk
+                raise MovieBroken(self.path, index, "the frame cannot be read: the file is damaged") from None
             yield index, frame
 
 
@@ -339,6 +377,7 @@ class CineReader(MovieReader):
 
     def __init__(self, path: Path) -> None:
         self._file = open(path, "rb")  # kept open between frames; close() closes it
+        self._size = os.fstat(self._file.fileno()).st_size
         try:
             self._open(path)
         except BaseException:
@@ -347,11 +386,11 @@ class CineReader(MovieReader):
         self._resources.append(self._file)
 
     def _read_at(self, offset: int, size: int, what: str) -> bytes:
-        self._file.seek(offset)
-        data = self._file.read(size)
-        if len(data) != size:
+        # Offsets and sizes come from the file: a damaged one may point anywhere, or ask for more than there is.
+        if not (0 <= offset and 0 <= size and offset + size <= self._size):
             raise InputError(self._path, f"is not a readable cine file: the {what} lies beyond the end of the file")
-        return data
+        self._file.seek(offset)
+        return self._file.read(size)
 
     def _open(self, path: Path) -> None:
         self._path = path
@@ -408,25 +447,27 @@ class CineReader(MovieReader):
         return None
 
     def _image_bytes(self, index: int) -> bytes | None:
-        """The pixel bytes of image ``index``, or None when the file ends before them."""
+        """The pixel bytes of image ``index``, or None when the file ends before them (or its offsets are
+        damaged)."""
         start = int(self._offsets[index])
+        if not 0 <= start <= self._size - 8:
+            return None
         self._file.seek(start)
-        head = self._file.read(4)
-        if len(head) < 4:
+        (annotation,) = struct.unpack("<I", self._file.read(4))
+        if annotation < 8 or start + annotation > self._size:
             return None
-        (annotation,) = struct.unpack("<I", head)
         self._file.seek(start + annotation - 4)
-        size_bytes = self._file.read(4)
-        if annotation < 8 or len(size_bytes) < 4:
+        (size,) = struct.unpack("<I", self._file.read(4))
+        if size == 0 or start + annotation + size > self._size:
             return None
-        (size,) = struct.unpack("<I", size_bytes)
-        data = self._file.read(size)
-        return data if len(data) == size and size > 0 else None
+        return self._file.read(size)
 
     def _frames(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
         for index in range(start, stop):
             data = self._image_bytes(index)
-            if data is None:
+            pixels = self._width * self._height
+            stored = {True: 3 * pixels // 2, False: pixels * (3 if self.colour else self._dtype.itemsize)}[self._packed]
+            if data is None or len(data) != stored:
                 raise MovieBroken(self.path, index, "the cine ends or is corrupt")
             if self._packed:
                 frame = _unpack_12bit(np.frombuffer(data, np.uint8)).reshape(self._height, self._width)

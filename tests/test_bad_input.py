@@ -60,6 +60,9 @@ def _corpus(folder: Path) -> dict[str, Path]:
     with h5py.File(folder / "no_frames.h5", "w") as handle:
         handle.create_dataset("frames", shape=(0, 48, 64), dtype="u1")
     files["no_frames.h5"] = folder / "no_frames.h5"
+    with h5py.File(folder / "unwritten.h5", "w") as handle:  # a stack made for 10 frames, 3 of them written
+        handle.create_dataset("frames", shape=(10, 48, 64), dtype="u1", chunks=(1, 48, 64))[:3] = FRAMES
+    files["unwritten.h5"] = folder / "unwritten.h5"
     with h5py.File(folder / "no_stack.h5", "w") as handle:
         handle.create_dataset("table", data=np.arange(5))
     files["no_stack.h5"] = folder / "no_stack.h5"
@@ -82,6 +85,7 @@ CASES = [
     (["detect", "{text.cine}", "-o", "{out}"], ["text.cine", "is not a Phantom cine file"]),
     (["detect", "{no_frames.h5}", "-o", "{out}"], ["no_frames.h5", "holds no frames"]),
     (["detect", "{no_stack.h5}", "-o", "{out}"], ["no_stack.h5", "has no frame stack"]),
+    (["detect", "{unwritten.h5}", "-o", "{out}"], ["unwritten.h5", "is incomplete", "30.0% of them"]),
     (["detect", "{no_images}", "-o", "{out}"], ["no_images", "is a folder with no"]),
     (["detect", "{missing.avi}", "-o", "{out}"], ["missing.avi", "no such file"]),
     (["detect", "{good.tif}", "-o", "{out}", "--frames", "5:2"], ["--frames", "selects no frame"]),

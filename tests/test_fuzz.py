@@ -1,6 +1,7 @@
 """Fuzzing: random bytes and truncations to every reader, random TOML to the configuration loader, random tables to
 linking and the measures. Each gives a correct result or grainpipe's own error (:class:`InputError`), never another
-exception. A few dozen examples each run by default; ``pytest -m slow`` runs the same properties on many more."""
+exception. A few dozen examples each run by default, the same ones every run (``derandomize``: CI is not left to
+chance); ``pytest -m slow`` runs the same properties on many more, new ones each time."""
 
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ from pipeline.readers import open_movie
 from synthetic.movie import MovieWriter
 
 ROOT = Path(__file__).resolve().parent
-QUICK = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+QUICK = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 LONG = settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 FRAMES = (np.random.default_rng(1).random((4, 24, 32)) * 255).astype(np.uint8)
 

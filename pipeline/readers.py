@@ -299,8 +299,9 @@ class _TiffReader(MovieReader):
 
 def _stored_fraction(dataset: h5py.Dataset) -> float:
     """The fraction of a dataset's elements that were ever written (HDF5 fills the rest with zeros on reading): of
-    its chunks for a chunked one, of its bytes for a contiguous one; 1 for an empty one."""
-    if dataset.size == 0:
+    its chunks for a chunked one, of its bytes for a contiguous one; 1 for an empty one, and for a virtual or
+    external one, whose storage lies in other files."""
+    if dataset.size == 0 or dataset.is_virtual or dataset.external:
         return 1.0
     if dataset.chunks is None:
         return min(1.0, dataset.id.get_storage_size() / (dataset.size * dataset.dtype.itemsize))

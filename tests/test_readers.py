@@ -282,3 +282,20 @@ def test_real_phantom_cines_read_as_pims_reads_them(name):
         digests = [hashlib.sha256(np.ascontiguousarray(frame).tobytes()).hexdigest() for _, frame in movie]
         assert digests == reference["sha256"]
         assert np.allclose(movie.timestamps_s, reference["seconds_from_first"], rtol=0, atol=1e-6)
+
+
+def test_a_virtual_hdf5_stack_reads_and_an_unwritten_one_is_refused(tmp_path):
+    """A virtual dataset keeps its frames in other files (its own storage is empty): it is not an incomplete one."""
+    frames = np.arange(3 * 4 * 5, dtype=np.uint8).reshape(3, 4, 5)
+    with h5py.File(tmp_path / "source.h5", "w") as handle:
+        handle["frames"] = frames
+    layout = h5py.VirtualLayout(shape=frames.shape, dtype=frames.dtype)
+    layout[:] = h5py.VirtualSource(str(tmp_path / "source.h5"), "frames", shape=frames.shape)
+    with h5py.File(tmp_path / "virtual.h5", "w") as handle:
+        handle.create_virtual_dataset("frames", layout)
+    with open_movie(tmp_path / "virtual.h5") as movie:
+        assert np.array_equal(np.stack([frame for _, frame in movie]), frames)
+    with h5py.File(tmp_path / "unwritten.h5", "w") as handle:
+        handle.create_dataset("frames", shape=(4, 4, 5), dtype="u1", chunks=(1, 4, 5))[:1] = frames[:1]  # 1 of 4
+    with pytest.raises(InputError, match="is incomplete"):
+        open_movie(tmp_path / "unwritten.h5")

@@ -552,8 +552,8 @@ class ArrayMovie(MovieReader):
     def _frames(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
         for index in range(start, stop):
             frame = np.asarray(self._stack[index])
-            if frame.shape != self.full_shape or frame.dtype != self.dtype:
-                raise MovieBroken(self.path, index, f"frame {index} is {frame.dtype} {frame.shape}, not like frame 0")
+            if frame.dtype != self.dtype:  # the shape is checked for every reader (MovieReader.read)
+                raise MovieBroken(self.path, index, f"frame {index} is {frame.dtype}, not {self.dtype} like frame 0")
             yield index, frame
 
 

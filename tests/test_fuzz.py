@@ -1,13 +1,16 @@
 """Fuzzing: random bytes and truncations to every reader, random TOML to the configuration loader, random tables to
 linking and the measures. Each gives a correct result or grainpipe's own error (:class:`InputError`), never another
-exception. A few dozen examples each run by default, the same ones every run (``derandomize``: CI is not left to
-chance); ``pytest -m slow`` runs the same properties on many more, new ones each time."""
+exception. Each test asserts that every outcome was one of those, and that both were met. A few dozen examples each
+run by default, the same ones every run (CI is not left to chance); ``pytest -m slow`` runs the same properties on
+many more, new ones each time."""
 
 from __future__ import annotations
 
 import io
 import math
 import tempfile
+from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 
 import h5py
@@ -27,8 +30,8 @@ from pipeline.readers import open_movie
 from synthetic.movie import MovieWriter
 
 ROOT = Path(__file__).resolve().parent
-QUICK = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
-LONG = settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+EXAMPLES = [25, pytest.param(400, marks=pytest.mark.slow, id="long")]
+"""Examples per property: the default run's (the same every run) and the slow run's (new ones each time)."""
 FRAMES = (np.random.default_rng(1).random((4, 24, 32)) * 255).astype(np.uint8)
 
 
@@ -52,30 +55,53 @@ def _valid_movies() -> dict[str, bytes]:
 MOVIES = _valid_movies()
 
 
-def _read_all(data: bytes, suffix: str) -> None:
-    """Open ``data`` as a movie file of ``suffix`` and read every frame: frames or an InputError, nothing else."""
+def _fuzz(strategy: st.SearchStrategy, outcome: Callable[[object], str], examples: int) -> Counter:
+    """How often each outcome ``outcome(value)`` gives over ``examples`` values drawn from ``strategy``; any other
+    exception than grainpipe's own fails the run. The default run's examples are the same every time (CI is not
+    left to chance); the slow run's are new each time."""
+    seen: Counter = Counter()
+
+    @settings(
+        max_examples=examples,
+        deadline=None,
+        suppress_health_check=[HealthCheck.too_slow],
+        derandomize=examples == EXAMPLES[0],
+        database=None,
+    )
+    @given(strategy)
+    def run(value) -> None:
+        seen[outcome(value)] += 1
+
+    run()
+    return seen
+
+
+def _read_all(data: bytes, suffix: str) -> str:
+    """Open ``data`` as a movie file of ``suffix`` and read every frame: ``"read"`` when every frame is a grey image,
+    ``"refused"`` for an InputError of one line that names the file, ``"bad …"`` otherwise."""
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / f"movie{suffix}"
         path.write_bytes(data)
         try:
             with open_movie(path) as movie:
-                for _, frame in movie:
-                    assert frame.ndim == 2 and frame.size > 0
+                if not all(frame.ndim == 2 and frame.size > 0 for _, frame in movie):
+                    return "bad frame"
         except InputError as error:
             text = str(error)
-            assert "\n" not in text and str(path) in text
+            return "refused" if "\n" not in text and str(path) in text else f"bad message: {text}"
+    return "read"
 
 
 suffixes = st.sampled_from(sorted(MOVIES))
 
 
-def _random_bytes(data: st.DataObject) -> None:
+def _random_bytes(data: st.DataObject) -> str:
     suffix = data.draw(suffixes)
     prefix = data.draw(st.sampled_from([b"", MOVIES[suffix][:16]]))  # random, or behind the format's signature
-    _read_all(prefix + data.draw(st.binary(min_size=1, max_size=4096)), suffix)
+    return _read_all(prefix + data.draw(st.binary(min_size=1, max_size=4096)), suffix)
 
 
-def _truncated(data: st.DataObject) -> None:
+def _truncated(data: st.DataObject) -> str:
     suffix = data.draw(suffixes)
     whole = MOVIES[suffix]
     cut = data.draw(st.integers(min_value=1, max_value=len(whole) - 1))
@@ -83,33 +109,21 @@ def _truncated(data: st.DataObject) -> None:
     if data.draw(st.booleans()) and len(damaged) > 8:  # flip a byte as well
         where = data.draw(st.integers(min_value=0, max_value=len(damaged) - 1))
         damaged[where] ^= data.draw(st.integers(min_value=1, max_value=255))
-    _read_all(bytes(damaged), suffix)
+    return _read_all(bytes(damaged), suffix)
 
 
-@QUICK
-@given(st.data())
-def test_readers_meet_random_bytes_with_their_own_error(data) -> None:
-    _random_bytes(data)
+@pytest.mark.parametrize("examples", EXAMPLES)
+def test_readers_meet_random_bytes_with_their_own_error(examples) -> None:
+    seen = _fuzz(st.data(), _random_bytes, examples)
+    assert set(seen) <= {"read", "refused"}, seen
+    assert seen["refused"] >= examples // 2  # random bytes are, nearly always, no movie
 
 
-@QUICK
-@given(st.data())
-def test_readers_meet_truncated_and_damaged_files_with_their_own_error(data) -> None:
-    _truncated(data)
-
-
-@pytest.mark.slow
-@LONG
-@given(st.data())
-def test_readers_meet_random_bytes_long(data) -> None:
-    _random_bytes(data)
-
-
-@pytest.mark.slow
-@LONG
-@given(st.data())
-def test_readers_meet_truncated_and_damaged_files_long(data) -> None:
-    _truncated(data)
+@pytest.mark.parametrize("examples", EXAMPLES)
+def test_readers_meet_truncated_and_damaged_files_with_their_own_error(examples) -> None:
+    seen = _fuzz(st.data(), _truncated, examples)
+    assert set(seen) <= {"read", "refused"}, seen
+    assert seen["refused"] > 0
 
 
 def test_an_hdf5_file_with_odd_datasets_is_refused_in_one_line(tmp_path) -> None:
@@ -124,7 +138,7 @@ def test_an_hdf5_file_with_odd_datasets_is_refused_in_one_line(tmp_path) -> None
 KEYS = ["method", "threshold", "diameter_px", "fast_steps", "polarity", "flat_field", "nope", "look", "iterations"]
 VALUES = st.one_of(
     st.integers(-5, 50).map(str),
-    st.floats(allow_nan=True, allow_infinity=True).map(lambda value: repr(value).replace("inf", "inf")),
+    st.floats(allow_nan=True, allow_infinity=True).map(repr),
     st.sampled_from(['"fast"', '"dark"', '"x"', "true", "false", "[1, 2]", "{a = 1}", '""', "nan", "-inf"]),
 )
 TOML_TEXT = st.one_of(
@@ -135,26 +149,20 @@ TOML_TEXT = st.one_of(
 )
 
 
-def _configuration(text: str) -> None:
+def _configuration(text: str) -> str:
+    """``"built"`` for a valid configuration, ``"refused"`` for one line naming the file, ``"bad …"`` otherwise."""
     try:
         config = build(DetectConfig, merge(stage_settings("detect"), parse_toml(text, "fuzz.toml")), source="fuzz.toml")
     except InputError as error:
-        assert "\n" not in str(error) and "fuzz.toml" in str(error)
-        return
-    assert config.threshold > 0 and math.isfinite(config.threshold)
+        return "refused" if "\n" not in str(error) and "fuzz.toml" in str(error) else f"bad message: {error}"
+    return "built" if config.threshold > 0 and math.isfinite(config.threshold) else f"bad threshold {config.threshold}"
 
 
-@QUICK
-@given(TOML_TEXT)
-def test_the_configuration_loader_meets_random_toml_with_its_own_error(text) -> None:
-    _configuration(text)
-
-
-@pytest.mark.slow
-@LONG
-@given(TOML_TEXT)
-def test_the_configuration_loader_meets_random_toml_long(text) -> None:
-    _configuration(text)
+@pytest.mark.parametrize("examples", EXAMPLES)
+def test_the_configuration_loader_meets_random_toml_with_its_own_error(examples) -> None:
+    seen = _fuzz(TOML_TEXT, _configuration, examples)
+    assert set(seen) <= {"built", "refused"}, seen
+    assert seen["built"] > 0 and seen["refused"] > 0
 
 
 COORDINATE = st.one_of(
@@ -165,33 +173,27 @@ TABLES = st.lists(st.tuples(st.integers(0, 6), COORDINATE, COORDINATE), min_size
 )
 
 
-def _linked(table: pd.DataFrame) -> None:
+def _linked(table: pd.DataFrame) -> str:
+    """``"linked"`` when every row keeps its place and no particle is in one frame twice, ``"refused"`` for NaN or
+    infinite positions refused as such, ``"bad …"`` otherwise."""
     finite = bool(np.isfinite(table[["x", "y"]].to_numpy()).all())
     try:
         tracks = link_detections(table, search_range_px=2.0, memory=1).table
     except InputError as error:
-        assert not finite and "NaN or infinite" in str(error)
-        return
-    assert finite
-    assert len(tracks) == len(table)
-    # Every row keeps its place and no particle is in one frame twice.
-    assert sorted(zip(tracks.frame, tracks.x, tracks.y, strict=True)) == sorted(
+        return "refused" if not finite and "NaN or infinite" in str(error) else f"bad refusal: {error}"
+    kept = sorted(zip(tracks.frame, tracks.x, tracks.y, strict=True)) == sorted(
         zip(table.frame, table.x, table.y, strict=True)
     )
-    assert not tracks.duplicated(["frame", "particle"]).any()
+    if not (finite and len(tracks) == len(table) and kept):
+        return "bad tracks"
+    return "bad duplicate" if tracks.duplicated(["frame", "particle"]).any() else "linked"
 
 
-@QUICK
-@given(TABLES)
-def test_linking_meets_random_tables_with_a_correct_result_or_its_own_error(table) -> None:
-    _linked(table)
-
-
-@pytest.mark.slow
-@LONG
-@given(TABLES)
-def test_linking_meets_random_tables_long(table) -> None:
-    _linked(table)
+@pytest.mark.parametrize("examples", EXAMPLES)
+def test_linking_meets_random_tables_with_a_correct_result_or_its_own_error(examples) -> None:
+    seen = _fuzz(TABLES, _linked, examples)
+    assert set(seen) <= {"linked", "refused"}, seen
+    assert seen["linked"] > 0 and seen["refused"] > 0
 
 
 def test_linking_a_million_rows_in_one_frame() -> None:
@@ -204,29 +206,24 @@ def test_linking_a_million_rows_in_one_frame() -> None:
 METRICS_CONFIG = build(MetricsConfig, stage_settings("metrics"), source="metrics.toml")
 
 
-def _measured(table: pd.DataFrame) -> None:
+def _measured(table: pd.DataFrame) -> str:
+    """``"measured"`` when ψ6 and the class fractions lie in [0, 1] (or are NaN for no cell), ``"refused"`` for the
+    measures' own one-line refusal (the command line reports it), ``"bad …"`` otherwise."""
     table = table.assign(particle=np.arange(len(table)) % 7)
     finite = bool(np.isfinite(table[["x", "y"]].to_numpy()).all())
     try:
         result = measure(table, 1.0, (40.0, 40.0), METRICS_CONFIG)
-    except ValueError as error:  # the measures' own refusals; the command line reports them in one line
-        assert "\n" not in str(error)
-        return
-    assert finite
+    except ValueError as error:
+        return "refused" if "\n" not in str(error) else f"bad message: {error}"
     movie = result.movie_metrics.iloc[0]
-    for column in ("psi6", "frac_a", "frac_b", "frac_c"):
-        value = movie[column]
-        assert math.isnan(value) or -1e-12 <= value <= 1 + 1e-12
+    values = [movie[column] for column in ("psi6", "frac_a", "frac_b", "frac_c")]
+    if not finite or not all(math.isnan(value) or -1e-12 <= value <= 1 + 1e-12 for value in values):
+        return f"bad measures {values}"
+    return "measured"
 
 
-@QUICK
-@given(TABLES)
-def test_the_measures_meet_random_tables_with_a_result_or_their_own_error(table) -> None:
-    _measured(table)
-
-
-@pytest.mark.slow
-@LONG
-@given(TABLES)
-def test_the_measures_meet_random_tables_long(table) -> None:
-    _measured(table)
+@pytest.mark.parametrize("examples", EXAMPLES)
+def test_the_measures_meet_random_tables_with_a_result_or_their_own_error(examples) -> None:
+    seen = _fuzz(TABLES, _measured, examples)
+    assert set(seen) <= {"measured", "refused"}, seen
+    assert seen["measured"] > 0 and seen["refused"] > 0

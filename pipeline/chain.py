@@ -2,21 +2,35 @@
 
 The configuration of a whole run is one mapping with a table per stage, ``{"detect": {…}, "link": {…},
 "metrics": {…}}``, each over its defaults in ``configs/``; a sweep worker and ``grainpipe run`` read the same.
+
+Two ways through: :func:`run_movie` returns every table in memory, for a movie of a few thousand frames and a
+Python session; :func:`run_into` streams each stage into the run file chunk by chunk, its tables read back frame by
+frame, so that memory stays the same for a movie of any length (the commands run this way, stage by stage, through
+:func:`detect_into`, :func:`link_into` and :func:`measure_into`).
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
-from pipeline.config import build, merge, stage_settings
-from pipeline.detect import Detections, detect_movie
+import numpy as np
+import pandas as pd
+
+from pipeline.config import build, merge, stage_settings, to_mapping, to_toml
+from pipeline.detect import DetectionPlan, Detections, detect_movie, plan_detection
 from pipeline.errors import InputError
-from pipeline.link import Tracks, link_detections
-from pipeline.metrics import MetricsConfig, MovieResult, measure
-from pipeline.store import save
+from pipeline.link import Linking, Tracks, link_detections, plan_linking
+from pipeline.metrics import Measurement, MetricsConfig, MovieResult, measure
+from pipeline.store import StreamedTable, file_fingerprint, open_run, save, write_stage
+
+Frames = Iterable[tuple[int, dict[str, np.ndarray]]]
+"""A table frame by frame, as :meth:`pipeline.store.RunFile.frames` yields it: ``(frame, {column: values})``."""
+Progress = Callable[[Iterable, int | None], Iterable]
+"""Wraps an iterable of frames, given their number where known (a progress bar)."""
 
 STAGE_SECTIONS = ("detect", "link", "metrics")
 """The tables of a run's configuration, one per analysis stage."""
@@ -112,3 +126,159 @@ def run_movie(
     except ValueError as error:
         raise InputError(str(found.attrs.get("input_path", "the movie")), str(error)) from None
     return MovieRun(found, tracks, result)
+
+
+def detect_into(
+    plan: DetectionPlan,
+    target: str | os.PathLike[str],
+    chunks: Iterable[pd.DataFrame] | None = None,
+    attrs: Mapping[str, Any] | None = None,
+) -> None:
+    """Write a planned detection into the run file ``target``, chunk by chunk as it is detected.
+
+    ``chunks`` is the detections table in chunks (default: ``plan.chunks()``, every frame on one thread per core);
+    ``attrs`` adds root attributes (the movie file's fingerprint). A movie that breaks part-way keeps the frames
+    before it and leaves the break in ``plan.broken`` (the caller says so).
+    """
+    write_stage(
+        target,
+        "detections",
+        {"detections": StreamedTable(plan.chunks() if chunks is None else chunks)},
+        attrs={**plan.attrs, **(attrs or {})},
+        config_toml=to_toml(to_mapping(plan.config)),
+        late_attrs=lambda: {"detected_frames": plan.detected_frames},
+        images={"first_frame": plan.first_frame},
+    )
+
+
+def link_into(
+    target: str | os.PathLike[str],
+    frames: Frames,
+    diameter_px: float | None,
+    fps: float | None,
+    settings: Mapping[str, Any],
+    source: str | os.PathLike[str],
+    attrs: Mapping[str, Any] | None = None,
+    progress: Progress | None = None,
+) -> Linking:
+    """Link detections (``frames`` with columns ``x, y``) into the run file ``target``'s ``tracks``, chunk by chunk;
+    the search range from ``settings`` or from D (px) and the fps (:func:`pipeline.link.plan_linking`). Returns the
+    linking, which counts what it linked.
+
+    Raises
+    ------
+    InputError
+        For a configuration that is not valid, no search range, or a NaN position, naming ``source``.
+    """
+    linking = plan_linking(settings, diameter_px, fps, source)
+    table = StreamedTable(linking.chunks(frames, progress=progress), {"length": linking.lengths_of})
+    attrs = {**(attrs or {}), **linking.attrs}
+    attrs.update({"diameter_px": float(diameter_px)} if diameter_px else {})
+    attrs.update({"fps": float(fps)} if fps else {})
+    write_stage(target, "tracks", {"tracks": table}, attrs=attrs, config_toml=to_toml(to_mapping(linking.config)))
+    return linking
+
+
+def measure_into(
+    target: str | os.PathLike[str],
+    frames: Frames,
+    diameter_px: float,
+    window_px: tuple[float, float],
+    config: MetricsConfig,
+    *,
+    phi: float | None = None,
+    label: str = "tracks",
+    source: str | os.PathLike[str] | None = None,
+    rows_per_chunk: int = 1 << 16,
+) -> MovieResult:
+    """Measure a table streamed frame by frame (``frames`` with columns ``x, y`` and, for the Lindemann ratios,
+    ``particle``) into the run file ``target``'s ``metrics``: the per-cell table is written as it is measured and
+    the movie's tables once every frame is in (:class:`pipeline.metrics.Measurement`). ``label`` says which table
+    was measured. Returns the measures, without the per-cell table (it is in the file).
+
+    Raises
+    ------
+    InputError
+        For D or a window that cannot be measured, or a NaN position, naming ``source`` (default ``target``).
+    """
+    source = source or target
+    try:
+        measurement = Measurement(diameter_px, window_px, config, phi)
+    except ValueError as error:
+        raise InputError(source, str(error)) from None
+    results: list[MovieResult] = []
+
+    def cells() -> Iterator[pd.DataFrame]:
+        pending, held = [Measurement.empty_cells()], 0
+        try:
+            for frame, columns in frames:
+                part = measurement.add(frame, columns["x"], columns["y"], columns.get("particle"))
+                pending.append(part)
+                held += len(part)
+                if held >= rows_per_chunk:
+                    yield pd.concat(pending, ignore_index=True)
+                    pending, held = [Measurement.empty_cells()], 0
+        except ValueError as error:
+            raise InputError(source, str(error)) from None
+        yield pd.concat(pending, ignore_index=True)
+        results.append(measurement.result())
+
+    def table(name: str) -> Callable[[], pd.DataFrame]:
+        return lambda: results[0].tables()[name]
+
+    tables = {"cells": StreamedTable(cells()), **{name: table(name) for name in MovieResult.MEASURE_TABLES}}
+    attrs = {"metrics_source": label, **measurement.attrs}
+    write_stage(target, "metrics", tables, attrs=attrs, config_toml=to_toml(to_mapping(config)))
+    return results[0]
+
+
+def run_into(
+    movie: Any,
+    target: str | os.PathLike[str],
+    config: Mapping[str, Any] | None = None,
+    *,
+    phi: float | None = None,
+    method: str | None = None,
+    diameter_px: float | None = None,
+    frames: tuple[int, int | None] | None = None,
+    region: tuple[tuple[int, int], tuple[int, int]] | None = None,
+    workers: int | None = None,
+) -> MovieResult:
+    """Detect, link and measure one movie into the run file ``target``, each stage streamed through the file, in
+    memory that does not grow with the movie's length; the arguments are those of :func:`run_movie`. Returns the
+    movie's measures (the tables are in the file: :func:`pipeline.store.open_run`).
+
+    Raises
+    ------
+    InputError
+        As :func:`run_movie`; a movie that breaks part-way ends in an error after its good frames are detected.
+    """
+    settings = run_settings(config)
+    target = Path(target)
+    plan = plan_detection(
+        movie, settings["detect"], method=method, diameter_px=diameter_px, frames=frames, region=region
+    )
+    with plan.movie:
+        fingerprint = file_fingerprint(movie) if isinstance(movie, (str, os.PathLike)) and Path(movie).is_file() else {}
+        detect_into(plan, target, plan.chunks(workers), fingerprint)
+    if plan.broken:
+        raise InputError(plan.broken.source, plan.broken.problem)
+    known = open_run(target).attrs
+    link_into(
+        target,
+        open_run(target).frames("detections", ["x", "y"]),
+        known.get("diameter_px"),
+        known.get("fps"),
+        settings["link"],
+        target,
+    )
+    known = open_run(target).attrs
+    metrics_config = build(MetricsConfig, settings["metrics"], source="metrics.toml")
+    return measure_into(
+        target,
+        open_run(target).frames("tracks", ["particle", "x", "y"]),
+        known["diameter_px"],
+        tuple(known["frame_px"]),
+        metrics_config,
+        phi=phi,
+    )

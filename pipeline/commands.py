@@ -12,6 +12,7 @@ import argparse
 import itertools
 import re
 import sys
+from collections.abc import Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -135,10 +136,11 @@ def _run_detect(args: argparse.Namespace) -> int:
 
 def _detect_into(target: Path, args: argparse.Namespace, settings: dict, source: str) -> None:
     """Detect ``args.movie`` into the run file ``target`` (streamed), saying its notes and a summary."""
+    from pipeline.chain import detect_into
     from pipeline.detect import plan_detection
     from pipeline.partial import PartialDetection, committed
     from pipeline.readers import parse_frames
-    from pipeline.store import StreamedTable, file_fingerprint, write_stage
+    from pipeline.store import file_fingerprint
 
     if args.workers is not None and args.workers < 1:
         raise InputError("--workers", f"must be at least 1, not {args.workers}")
@@ -171,15 +173,7 @@ def _detect_into(target: Path, args: argparse.Namespace, settings: dict, source:
             )
         fresh = plan.chunks(args.workers, progress_of(args, "detect"), skip=plan.detected_frames)
         chunks = itertools.chain(done, committed(fresh, partial, lambda: plan.detected_frames))
-        write_stage(
-            target,
-            "detections",
-            {"detections": StreamedTable(chunks)},
-            attrs={**plan.attrs, **fingerprint},
-            config_toml=config_toml,
-            late_attrs=lambda: {"detected_frames": plan.detected_frames},
-            images={"first_frame": plan.first_frame},
-        )
+        detect_into(plan, target, chunks, fingerprint)
     partial.discard()
     if plan.broken:
         problem = (
@@ -258,15 +252,9 @@ def _link_into(
     target: Path, frames, diameter, fps, attrs: dict, settings: dict, source: Path, args: argparse.Namespace
 ) -> None:
     """Link detections (``frames``, as :class:`pipeline.link.Linking` takes them) into the run file ``target``."""
-    from pipeline.link import plan_linking
-    from pipeline.store import StreamedTable, write_stage
+    from pipeline.chain import link_into
 
-    linking = plan_linking(settings, diameter, fps, source)
-    table = StreamedTable(linking.chunks(frames, progress=progress_of(args, "link")), {"length": linking.lengths_of})
-    attrs = {**attrs, **linking.attrs}
-    attrs.update({"diameter_px": float(diameter)} if diameter else {})
-    attrs.update({"fps": float(fps)} if fps else {})
-    write_stage(target, "tracks", {"tracks": table}, attrs=attrs, config_toml=to_toml(to_mapping(linking.config)))
+    linking = link_into(target, frames, diameter, fps, settings, source, attrs, progress_of(args, "link"))
     if not args.quiet:
         mean = linking.rows / linking.tracks if linking.tracks else 0.0
         print(
@@ -290,45 +278,60 @@ def _add_metrics_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--phi", type=float, help="filling fraction of the movie, kept beside its measures")
 
 
-def _metrics_input(args: argparse.Namespace) -> tuple[pd.DataFrame, dict, str]:
-    """The table ``grainpipe metrics`` measures, what its run file knows (D, frame size, φ) and its name."""
+def _metrics_input(args: argparse.Namespace) -> tuple[Iterable, dict, str]:
+    """The table ``grainpipe metrics`` measures, frame by frame; what its run file knows (D, frame size, φ); and the
+    table's name."""
+    import numpy as np
+
     from pipeline.store import open_run
 
     source = Path(args.input)
+    needed = ("frame", "particle", "x", "y")
     if source.suffix.lower() in TABLE_SUFFIXES:
         if args.output is None:
             raise InputError(source, "is a table; give the run file to write with -o OUT.h5")
-        table, known, label = read_table(source), {}, "table"
-    else:
-        run = open_run(source)
-        if not run.has_table(args.source):
-            hint = "run grainpipe link first, or use --source truth" if args.source == "tracks" else "no ground truth"
-            raise InputError(source, f"has no {args.source} to measure ({hint})")
-        table, known, label = run.table(args.source), run.attrs, args.source
-    missing = [column for column in ("frame", "particle", "x", "y") if column not in table]
+        table = read_table(source)
+        _check_columns(source, [column for column in needed if column not in table])
+        table = table.sort_values("frame", kind="stable")
+        bounds = np.flatnonzero(np.diff(table.frame.to_numpy())) + 1
+        columns = {name: table[name].to_numpy() for name in needed}
+        frames = (
+            (int(columns["frame"][part[0]]), {name: columns[name][part] for name in needed[1:]})
+            for part in np.split(np.arange(len(table)), bounds)
+            if len(part)
+        )
+        return frames, {}, "table"
+    run = open_run(source)
+    if not run.has_table(args.source):
+        hint = "run grainpipe link first, or use --source truth" if args.source == "tracks" else "no ground truth"
+        raise InputError(source, f"has no {args.source} to measure ({hint})")
+    _check_columns(source, [column for column in needed if column not in run.columns(args.source)])
+    return run.frames(args.source, needed[1:]), run.attrs, args.source
+
+
+def _check_columns(source: Path, missing: list[str]) -> None:
     if missing:
         need = " (the Lindemann ratio follows each particle)" if missing == ["particle"] else ""
         raise InputError(source, f"has no column {', '.join(missing)}{need}")
-    return table, known, label
 
 
 def _run_metrics(args: argparse.Namespace) -> int:
-    table, known, label = _metrics_input(args)
+    frames, known, label = _metrics_input(args)
     target = output_path(args.output or args.input)
     size = args.window_px or known.get("frame_px") or known.get("sensor_px")
     phi = args.phi if args.phi is not None else known.get("phi")
     settings = settings_of("metrics", args)
-    _measure_into(target, table, args.diameter_px or known.get("diameter_px"), size, phi, label, settings, args)
+    _measure_into(target, frames, args.diameter_px or known.get("diameter_px"), size, phi, label, settings, args)
     return 0
 
 
 def _measure_into(
-    target: Path, table: pd.DataFrame, diameter, size, phi, label: str, settings: dict, args: argparse.Namespace
+    target: Path, frames: Iterable, diameter, size, phi, label: str, settings: dict, args: argparse.Namespace
 ) -> None:
-    """Measure ``table`` into the run file ``target``; ``label`` says which table it is."""
+    """Measure a table streamed frame by frame into the run file ``target``; ``label`` says which table it is."""
+    from pipeline.chain import measure_into
     from pipeline.config import build
-    from pipeline.metrics import MetricsConfig, measure
-    from pipeline.store import write_stage
+    from pipeline.metrics import MetricsConfig
 
     source = Path(getattr(args, "input", None) or target)
     config = build(MetricsConfig, settings, source=args.config or "metrics.toml")
@@ -336,12 +339,7 @@ def _measure_into(
         raise InputError(source, "needs the sphere diameter: give --diameter-px D")
     if size is None:
         raise InputError(source, "needs the frame size: give --window-px W H")
-    try:
-        result = measure(table, float(diameter), tuple(size), config, phi=phi)
-    except ValueError as error:
-        raise InputError(source, str(error)) from None
-    attrs = {"metrics_source": label, **result.attrs}
-    write_stage(target, "metrics", result.tables(), attrs=attrs, config_toml=to_toml(to_mapping(config)))
+    result = measure_into(target, frames, float(diameter), tuple(size), config, phi=phi, label=label, source=source)
     if not args.quiet:
         if result.masked:
             reasons = ", ".join(f"{reason}: {count}" for reason, count in result.masked.items())
@@ -386,9 +384,10 @@ def _run_run(args: argparse.Namespace) -> int:
     _link_into(
         target, frames, known.get("diameter_px"), known.get("fps"), {}, {**settings["link"], **link}, target, args
     )
-    tracks, known = open_run(target).table("tracks"), open_run(target).attrs
+    run = open_run(target)
+    tracks = run.frames("tracks", ["particle", "x", "y"])
     _measure_into(
-        target, tracks, known["diameter_px"], known["frame_px"], args.phi, "tracks", settings["metrics"], args
+        target, tracks, run.attrs["diameter_px"], run.attrs["frame_px"], args.phi, "tracks", settings["metrics"], args
     )
     return 0
 

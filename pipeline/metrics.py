@@ -29,7 +29,7 @@ Per-movie uncertainties of per-frame measures use the integrated autocorrelation
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numba
@@ -431,79 +431,143 @@ def inside(x: np.ndarray, y: np.ndarray, window: np.ndarray, margin: float) -> n
     return (x >= x0 + margin) & (x <= x1 - margin) & (y >= y0 + margin) & (y <= y1 - margin)
 
 
-def track_segments(frame: np.ndarray, particle: np.ndarray, max_gap: int) -> np.ndarray:
-    """Segment label of every row: runs of one particle id whose frames are at most ``max_gap`` apart.
+class SegmentSpread:
+    """The Lindemann ratio's mean squared displacement about each track segment's mean, accumulated frame by frame.
 
-    Rows need not be sorted; the labels are integers 0 … segments − 1.
+    A segment is a run of one particle's rows whose frames are at most ``max_gap`` apart; a segment of at least
+    ``min_frames`` rows counts, weighted by its rows. Each open segment keeps its rows, mean and sum of squared
+    deviations, updated one row at a time (Welford, Technometrics 4, 419 (1962)): no cancellation however far the
+    positions lie from the origin. A closed segment leaves five sums behind, so memory holds only the segments still
+    open, whatever the movie's length. Frames must come in increasing order.
     """
-    order = np.lexsort((frame, particle))
-    f, p = frame[order], particle[order]
-    new = np.r_[True, (p[1:] != p[:-1]) | (np.diff(f) > max_gap)]
-    labels = np.empty(len(frame), dtype=np.int64)
-    labels[order] = np.cumsum(new) - 1
-    return labels
+
+    def __init__(self, min_frames: int, max_gap: int) -> None:
+        self.min_frames, self.max_gap = min_frames, max_gap
+        self.slot_of: dict[int, int] = {}
+        self.free: list[int] = []
+        self.last = np.zeros(0, np.int64)
+        self.rows = np.zeros(0, np.int64)
+        self.mean = np.zeros((0, 2))
+        self.squares = np.zeros(0)
+        self.sums = np.zeros(5)  # Σn, Σn·s, Σn²·s², Σn²·s, Σn² over counted segments, s = a segment's mean square
+        self.segments = 0
+        self.frame = -1
+
+    def _slots(self, ids: np.ndarray) -> np.ndarray:
+        slots = np.empty(len(ids), np.int64)
+        for k, particle in enumerate(ids.tolist()):
+            slot = self.slot_of.get(particle)
+            if slot is None:
+                if not self.free:
+                    self._grow()
+                slot = self.free.pop()
+                self.slot_of[particle] = slot
+                self.rows[slot] = 0
+            slots[k] = slot
+        return slots
+
+    def _grow(self) -> None:
+        size = len(self.last)
+        grown = max(64, 2 * size)
+        self.last = np.concatenate([self.last, np.zeros(grown - size, np.int64)])
+        self.rows = np.concatenate([self.rows, np.zeros(grown - size, np.int64)])
+        self.mean = np.concatenate([self.mean, np.zeros((grown - size, 2))])
+        self.squares = np.concatenate([self.squares, np.zeros(grown - size)])
+        self.free.extend(range(grown - 1, size - 1, -1))
+
+    def _close(self, slots: np.ndarray) -> None:
+        """Fold the segments in ``slots`` into the sums and empty them."""
+        n = self.rows[slots]
+        counted = n >= self.min_frames
+        n, spread = n[counted].astype(np.float64), self.squares[slots][counted] / np.maximum(n[counted], 1)
+        self.sums += [
+            n.sum(),
+            (n * spread).sum(),
+            (n * n * spread * spread).sum(),
+            (n * n * spread).sum(),
+            (n * n).sum(),
+        ]
+        self.segments += int(counted.sum())
+        self.rows[slots] = 0
+        self.squares[slots] = 0.0
+        self.mean[slots] = 0.0
+
+    def add(self, frame: int, ids: np.ndarray, xy: np.ndarray) -> None:
+        """One frame's rows: particle ids and positions (D), shape (n, 2)."""
+        self.frame = frame
+        slots = self._slots(ids)
+        broken = (self.rows[slots] > 0) & (frame - self.last[slots] > self.max_gap)
+        if broken.any():
+            self._close(slots[broken])
+        self.last[slots] = frame
+        self.rows[slots] += 1
+        delta = xy - self.mean[slots]
+        self.mean[slots] += delta / self.rows[slots][:, None]
+        self.squares[slots] += np.einsum("ij,ij->i", delta, xy - self.mean[slots])
+        if frame % 256 == 0:
+            self._release(frame)
+
+    def _release(self, frame: int) -> None:
+        """Close the segments that no later frame can continue, and free their slots."""
+        stale = [(particle, slot) for particle, slot in self.slot_of.items() if frame - self.last[slot] > self.max_gap]
+        if stale:
+            slots = np.array([slot for _, slot in stale], np.int64)
+            self._close(slots)
+            for particle, slot in stale:
+                del self.slot_of[particle]
+                self.free.append(slot)
+
+    def result(self, bond_length: float) -> tuple[float, float, int]:
+        """(γ_m, its standard error over segments by the delta method, segments used), once every frame is in."""
+        self._close(np.array(list(self.slot_of.values()), np.int64))
+        self.slot_of.clear()
+        total, weighted, fourth, second, weight_squares = self.sums
+        segments = self.segments
+        if not segments or not np.isfinite(bond_length) or bond_length <= 0:
+            return float("nan"), float("nan"), segments
+        msd = weighted / total
+        gamma = np.sqrt(msd) / bond_length
+        if segments < 2 or msd <= 0:
+            return float(gamma), float("nan"), segments
+        deviations = max(fourth - 2.0 * msd * second + msd * msd * weight_squares, 0.0) / total**2
+        spread = np.sqrt(deviations * segments / (segments - 1))
+        return float(gamma), float(gamma * spread / (2.0 * msd)), segments
 
 
-def lindemann(table: pd.DataFrame, bond_length: float, min_frames: int, max_gap: int) -> tuple[float, float, int]:
-    """γ_m = sqrt(<(r − <r>)²>) / L over the track segments of a table ``frame, particle, x, y``, lengths in D.
+class CageSpread:
+    """Zahn & Maret's γ_L(t) = <(Δu_i(t) − Δu_j(t))²> / (2 L²) over Voronoi bonds at lag ``lag`` frames, accumulated
+    frame by frame: only the last ``lag`` frames' positions and bonds are held. Frames must come in increasing
+    order."""
 
-    Rows are cut into segments at gaps longer than ``max_gap`` frames; segments of at least ``min_frames`` rows
-    count, each weighted by its rows. Returns (γ_m, its standard error over segments by the delta method, segments
-    used).
-    """
-    if not len(table) or not np.isfinite(bond_length) or bond_length <= 0:
-        return float("nan"), float("nan"), 0
-    label = track_segments(table.frame.to_numpy(), table.particle.to_numpy(), max_gap)
-    size = np.bincount(label)
-    long = size[label] >= min_frames
-    label, xy = label[long], table[["x", "y"]].to_numpy()[long]
-    if not len(label):
-        return float("nan"), float("nan"), 0
-    _, label = np.unique(label, return_inverse=True)
-    size = np.bincount(label)
-    mean = np.column_stack([np.bincount(label, weights=xy[:, k]) for k in (0, 1)]) / size[:, None]
-    squared = ((xy - mean[label]) ** 2).sum(axis=1)
-    per_segment = np.bincount(label, weights=squared) / size
-    msd = float(np.average(per_segment, weights=size))
-    segments = len(size)
-    gamma = np.sqrt(msd) / bond_length
-    if segments < 2 or msd <= 0:
-        return float(gamma), float("nan"), segments
-    weights = size / size.sum()
-    spread = np.sqrt(np.sum(weights**2 * (per_segment - msd) ** 2) * segments / (segments - 1))
-    return float(gamma), float(gamma * spread / (2.0 * msd)), segments
+    def __init__(self, lag: int) -> None:
+        self.lag = lag
+        self.held: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self.values: list[float] = []
 
+    def add(self, frame: int, ids: np.ndarray, xy: np.ndarray, pairs: np.ndarray) -> None:
+        """One frame's particle ids, positions (D) and the particle-id pairs of its kept cells' bonds."""
+        start = self.held.pop(frame - self.lag, None)
+        for old in [key for key in self.held if key < frame - self.lag]:
+            del self.held[old]
+        if start is not None:
+            start_ids, start_xy, start_pairs = start
+            at0 = pd.Index(start_ids).get_indexer(start_pairs.ravel())
+            at1 = pd.Index(ids).get_indexer(start_pairs.ravel())
+            present = ((at0 >= 0) & (at1 >= 0)).reshape(-1, 2).all(axis=1)
+            if present.any():
+                at0, at1 = at0.reshape(-1, 2)[present], at1.reshape(-1, 2)[present]
+                moved = xy[at1] - start_xy[at0]
+                relative = moved[:, 0] - moved[:, 1]
+                self.values.append(float(np.mean(np.einsum("ij,ij->i", relative, relative))))
+        if len(pairs):
+            self.held[frame] = (ids, xy, pairs)
 
-def cage_lindemann(
-    frames: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
-    pairs_of: dict[int, np.ndarray],
-    lag: int,
-    bond_length: float,
-) -> tuple[float, float]:
-    """Zahn & Maret's γ_L(t) = <(Δu_i(t) − Δu_j(t))²> / (2 L²) over Voronoi bonds at lag ``lag`` frames.
-
-    ``frames`` maps a frame to (particle ids, x, y) in D; ``pairs_of`` maps it to the particle-id pairs of the bonds
-    of its kept cells. Returns γ_L and its standard error over the start frames (:func:`correlated_error`).
-    """
-    values = []
-    for start, pairs in pairs_of.items():
-        later = frames.get(start + lag)
-        if later is None or not len(pairs):
-            continue
-        ids0, x0, y0 = frames[start]
-        ids1, x1, y1 = later
-        at0 = pd.Index(ids0).get_indexer(pairs.ravel())
-        at1 = pd.Index(ids1).get_indexer(pairs.ravel())
-        present = ((at0 >= 0) & (at1 >= 0)).reshape(-1, 2).all(axis=1)
-        if not present.any():
-            continue
-        at0, at1 = at0.reshape(-1, 2)[present], at1.reshape(-1, 2)[present]
-        ux, uy = x1[at1] - x0[at0], y1[at1] - y0[at0]
-        relative = (ux[:, 0] - ux[:, 1]) ** 2 + (uy[:, 0] - uy[:, 1]) ** 2
-        values.append(relative.mean() / (2.0 * bond_length**2))
-    if not values:
-        return float("nan"), float("nan")
-    return float(np.mean(values)), correlated_error(np.asarray(values))
+    def result(self, bond_length: float) -> tuple[float, float]:
+        """γ_L and its standard error over the start frames (:func:`correlated_error`)."""
+        if not self.values:
+            return float("nan"), float("nan")
+        values = np.asarray(self.values) / (2.0 * bond_length**2)
+        return float(np.mean(values)), correlated_error(values)
 
 
 FRAME_COLUMNS = ("frame", "n_particles", "n_cells", "psi6", "frac_a", "frac_b", "frac_c", "g_contact", "bond_length")
@@ -541,6 +605,8 @@ class MovieResult:
     config: MetricsConfig
     attrs: dict[str, Any]
     stage: ClassVar[str] = "metrics"
+    MEASURE_TABLES: ClassVar[tuple[str, ...]] = ("frame_metrics", "movie_metrics", "gofr", "zeta_hist")
+    """The tables of the movie's measures, settled once every frame is measured (all but the per-cell table)."""
 
     def images(self) -> dict[str, np.ndarray]:
         """The run file's images of this stage: none (:func:`pipeline.store.save`)."""
@@ -557,34 +623,95 @@ class MovieResult:
         }
 
 
-@dataclass
-class _Frames:
-    """The per-frame results of :func:`measure` gathered over a movie: the rows of ``frame_metrics``, the summed
-    g(r), and per kept cell its frame, particle, ζ, neighbour count and local ψ6; for the Lindemann ratios each
-    frame's positions and bond pairs."""
+class Measurement:
+    """One movie's measures accumulated frame by frame (:func:`measure` feeds it a table; ``grainpipe metrics``
+    streams a run file's tracks through it), in memory that does not grow with the movie's length beyond a few
+    numbers per frame: each frame's Voronoi cells are handed back as they are measured, g(r) and P(ζ) are running
+    sums, the Lindemann ratios keep only their open segments (:class:`SegmentSpread`) and the last
+    ``cage_lag_frames`` frames (:class:`CageSpread`).
 
-    contact: np.ndarray
-    rows: list[tuple] = field(default_factory=list)
-    g_sum: np.ndarray | float = 0.0
-    g_frames: int = 0
-    cell_parts: list[dict[str, np.ndarray]] = field(default_factory=list)
-    bond_sum: float = 0.0
-    bond_count: int = 0
-    masked: dict[str, int] = field(default_factory=dict)
-    positions_of: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=dict)
-    pairs_of: dict[int, np.ndarray] = field(default_factory=dict)
+    The window analysed is ``window_px`` (a :class:`Window`, or the frame's (width, height) in px) shrunk by
+    ``edge_margin_diameters`` on every side, and only the spheres whose centres lie in it are used: a sphere cut by
+    the frame's edge is found by some detectors and not others, and an estimator that assumed the whole frame while
+    missing those spheres would be biased (g(r) by up to the ratio of the two areas). Positions are shifted to the
+    analysed window's corner and divided by D before anything is computed, so the results do not depend on where
+    the window lies in the camera's coordinates. ``config`` defaults to ``configs/metrics.toml``; ``phi`` is kept
+    beside the measures (and gives Henderson's contact value).
 
-    def add(
+    Raises
+    ------
+    ValueError
+        For D that is not positive or a window smaller than 3 D.
+    """
+
+    def __init__(
         self,
-        index: int,
-        points: np.ndarray,
-        ids: np.ndarray | None,
-        window: np.ndarray,
-        r_max: float,
-        config: MetricsConfig,
+        diameter_px: float,
+        window_px: Window | tuple[float, float],
+        config: MetricsConfig | None = None,
+        phi: float | None = None,
     ) -> None:
-        """Measure one frame's ``points`` (D, in the analysed window) and keep what the movie's measures need."""
-        cells = voronoi_cells(points, window, config.duplicate_diameters)
+        if config is None:
+            config = build(MetricsConfig, stage_settings("metrics"), source="metrics.toml")
+        if not isinstance(window_px, Window):
+            window_px = Window.of_frame(*window_px)
+        if not diameter_px or not diameter_px > 0:
+            raise ValueError(f"D must be a positive number of px, not {diameter_px}")
+        width, height = window_px.size
+        if min(width, height) < 3 * diameter_px:
+            raise ValueError(f"the window ({width:g} × {height:g} px) is smaller than 3 D ({3 * diameter_px:g} px)")
+        self.config, self.phi, self.diameter_px = config, phi, float(diameter_px)
+        self.window_px = window_px
+        margin = config.edge_margin_diameters
+        self.corner_px = np.array([window_px.x0, window_px.y0])
+        self.window = np.array([0.0, 0.0, width / diameter_px - 2 * margin, height / diameter_px - 2 * margin])
+        self.r_max = min(config.gofr_max_diameters, 0.99 * min(self.window[2], self.window[3]))
+        self.edges = np.arange(round(self.r_max / config.gofr_bin_diameters) + 1) * config.gofr_bin_diameters
+        self.contact = contact_weights(self.edges, config.contact_fit_diameters)
+        self.zeta_edges = np.arange(1.0, config.zeta_max + 0.5 * config.zeta_bin, config.zeta_bin)
+        self.rows: list[tuple] = []
+        self.g_sum = np.zeros(len(self.edges) - 1)
+        self.g_frames = 0
+        self.zeta_counts = np.zeros(len(self.zeta_edges) - 1)
+        self.cell_count = 0
+        self.bond_sum = 0.0
+        self.bond_count = 0
+        self.masked: dict[str, int] = {}
+        self.tracked: bool | None = None
+        self.segments = SegmentSpread(config.min_track_frames, config.max_gap_frames)
+        self.cage = CageSpread(config.cage_lag_frames)
+        self.last_frame: int | None = None
+
+    def add(self, frame: int, x_px: np.ndarray, y_px: np.ndarray, particle: np.ndarray | None = None) -> pd.DataFrame:
+        """Measure one frame, its positions in px (and, for the Lindemann ratios, its particle ids); frames in
+        increasing order. Returns the frame's rows of the per-cell table (:meth:`empty_cells` has its columns).
+
+        Raises
+        ------
+        ValueError
+            For a NaN or infinite position, a frame that does not come after the last, or a frame with particle ids
+            in a movie without (or the other way round).
+        """
+        if self.last_frame is not None and frame <= self.last_frame:
+            raise ValueError(f"frame {frame} comes after frame {self.last_frame}: frames must come in increasing order")
+        if self.tracked is None:
+            self.tracked = particle is not None
+        elif self.tracked != (particle is not None):
+            raise ValueError(
+                f"frame {frame} {'lacks' if self.tracked else 'has'} particle ids, unlike the frames before"
+            )
+        self.last_frame = frame
+        points = np.column_stack([np.asarray(x_px, np.float64), np.asarray(y_px, np.float64)])
+        points = (points - self.corner_px) / self.diameter_px - self.config.edge_margin_diameters
+        if not np.isfinite(points).all():
+            raise ValueError(f"frame {frame} has a NaN or infinite position")
+        within = inside(points[:, 0], points[:, 1], self.window, 0.0)
+        points = points[within]
+        ids = np.asarray(particle)[within] if particle is not None else None
+        if not len(points):
+            return self.empty_cells()
+        config = self.config
+        cells = voronoi_cells(points, self.window, config.duplicate_diameters)
         if cells.masked:
             self.masked[cells.masked] = self.masked.get(cells.masked, 0) + 1
         kept = cells.kept
@@ -594,14 +721,16 @@ class _Frames:
             fractions = np.bincount(classify(zeta, config.class_a_below, config.class_c_from), minlength=3) / n_cells
         else:
             fractions = np.full(3, np.nan)
-        g = pair_correlation(points, window, r_max, config.gofr_bin_diameters)[1]
+        g = pair_correlation(points, self.window, self.r_max, config.gofr_bin_diameters)[1]
         if len(points) >= 2:
-            self.g_sum = self.g_sum + g
+            self.g_sum += g
             self.g_frames += 1
+        self.zeta_counts += np.histogram(zeta, bins=self.zeta_edges)[0]
+        self.cell_count += n_cells
         psi6 = cells.psi6[kept]
         self.rows.append(
             (
-                index,
+                frame,
                 len(points),
                 n_cells,
                 abs(psi6.mean()) if n_cells else np.nan,
@@ -612,37 +741,75 @@ class _Frames:
         )
         self.bond_sum += float(cells.bonds.sum())
         self.bond_count += len(cells.bonds)
-        labels = ids if ids is not None else np.arange(len(points))
-        self.cell_parts.append(
-            {
-                "frame": np.full(n_cells, index, dtype=np.int64),
-                "particle": labels[kept],
-                "zeta": zeta,
-                "neighbours": cells.neighbours[kept],
-                "psi6": psi6,
-            }
-        )
         if ids is not None:
-            self.positions_of[index] = (ids, points[:, 0], points[:, 1])
-            self.pairs_of[index] = ids[cells.pairs]
-
-    def cells(self) -> pd.DataFrame:
-        """The per-cell table: frame, particle, ζ, neighbour count, |ψ6| and arg ψ6 of every kept cell."""
-
-        def joined(name: str, empty: np.ndarray) -> np.ndarray:
-            return np.concatenate([part[name] for part in self.cell_parts]) if self.cell_parts else empty
-
-        psi6 = joined("psi6", np.zeros(0, complex))
+            ids = ids.astype(np.int64)
+            self.segments.add(frame, ids, points)
+            self.cage.add(frame, ids, points, ids[cells.pairs])
+        labels = ids if ids is not None else np.arange(len(points))
         return pd.DataFrame(
             {
-                "frame": joined("frame", np.zeros(0, np.int64)),
-                "particle": joined("particle", np.zeros(0, np.int64)).astype(np.int64),
-                "zeta": joined("zeta", np.zeros(0)),
-                "neighbours": joined("neighbours", np.zeros(0, np.int64)),
+                "frame": np.full(n_cells, frame, dtype=np.int64),
+                "particle": labels[kept].astype(np.int64),
+                "zeta": zeta,
+                "neighbours": cells.neighbours[kept],
                 "psi6_abs": np.abs(psi6),
                 "psi6_arg": np.angle(psi6),
             }
         )
+
+    @staticmethod
+    def empty_cells() -> pd.DataFrame:
+        """The per-cell table with no rows: frame, particle, ζ, neighbour count, |ψ6| and arg ψ6 of a kept cell."""
+        return pd.DataFrame(
+            {
+                "frame": np.zeros(0, np.int64),
+                "particle": np.zeros(0, np.int64),
+                "zeta": np.zeros(0),
+                "neighbours": np.zeros(0, np.int64),
+                "psi6_abs": np.zeros(0),
+                "psi6_arg": np.zeros(0),
+            }
+        )
+
+    def result(self, cells: pd.DataFrame | None = None) -> MovieResult:
+        """The movie's measures once every frame is in; ``cells`` is the per-cell table if it was gathered (a
+        streamed one was written as it came, and the result holds none)."""
+        frame_metrics = pd.DataFrame(self.rows, columns=list(FRAME_COLUMNS))
+        g_mean = self.g_sum / self.g_frames if self.g_frames else np.full(len(self.edges) - 1, np.nan)
+        gofr = pd.DataFrame({"r": 0.5 * (self.edges[1:] + self.edges[:-1]), "g": g_mean})
+        density = self.zeta_counts / (self.cell_count * self.config.zeta_bin) if self.cell_count else self.zeta_counts
+        zeta_hist = pd.DataFrame({"zeta": 0.5 * (self.zeta_edges[1:] + self.zeta_edges[:-1]), "p": density})
+        bond_length = self.bond_sum / self.bond_count if self.bond_count else float("nan")
+        movie = _movie_row(frame_metrics, self.contact, g_mean, self.phi)
+        if self.tracked:
+            gamma, gamma_err, segments = self.segments.result(bond_length)
+            cage, cage_err = self.cage.result(bond_length)
+        else:
+            gamma = gamma_err = cage = cage_err = np.nan
+            segments = 0
+        movie.update(
+            gamma_m=gamma,
+            gamma_m_err=gamma_err,
+            gamma_cage=cage,
+            gamma_cage_err=cage_err,
+            bond_length=bond_length,
+            frames=float(len(frame_metrics)),
+            cells=float(frame_metrics.n_cells.sum()),
+            segments=float(segments),
+            masked_frames=float(sum(self.masked.values())),
+        )
+        movie_metrics = pd.DataFrame([movie])[list(MOVIE_COLUMNS) + sorted(set(movie) - set(MOVIE_COLUMNS))]
+        cells = self.empty_cells() if cells is None else cells
+        return MovieResult(frame_metrics, movie_metrics, gofr, zeta_hist, cells, self.masked, self.config, self.attrs)
+
+    @property
+    def attrs(self) -> dict[str, Any]:
+        """What a run file records of the measurement: D (px), the frame's size (px) and φ where given."""
+        width, height = self.window_px.size
+        attrs = {"diameter_px": self.diameter_px, "frame_px": [float(width), float(height)]}
+        if self.phi is not None:
+            attrs["phi"] = float(self.phi)
+        return attrs
 
 
 def measure(
@@ -652,15 +819,8 @@ def measure(
     config: MetricsConfig | None = None,
     phi: float | None = None,
 ) -> MovieResult:
-    """Every measure of one movie from a table ``frame, x, y`` (px) and, for the Lindemann ratios, ``particle``.
-
-    The window analysed is ``window_px`` (a :class:`Window`, or the frame's (width, height) in px) shrunk by
-    ``edge_margin_diameters`` on every side, and only the spheres whose centres lie in it are used: a sphere cut by
-    the frame's edge is found by some detectors and not others, and an estimator that assumed the whole frame while
-    missing those spheres would be biased (g(r) by up to the ratio of the two areas). Positions are shifted to the
-    analysed window's corner and divided by D before anything is computed, so the results do not depend on where
-    the window lies in the camera's coordinates. ``config`` defaults to ``configs/metrics.toml``; ``phi`` is kept
-    beside the measures (and gives Henderson's contact value).
+    """Every measure of one movie from a table ``frame, x, y`` (px) and, for the Lindemann ratios, ``particle``
+    (:class:`Measurement` says which spheres and window are measured).
 
     Raises
     ------
@@ -679,86 +839,33 @@ def measure(
     >>> round(float(movie.psi6), 6), float(movie.frac_a)
     (1.0, 1.0)
     """
-    if config is None:
-        config = build(MetricsConfig, stage_settings("metrics"), source="metrics.toml")
-    if not isinstance(window_px, Window):
-        window_px = Window.of_frame(*window_px)
-    if not diameter_px or diameter_px <= 0:
-        raise ValueError(f"D must be a positive number of px, not {diameter_px}")
-    width, height = window_px.size
-    if min(width, height) < 3 * diameter_px:
-        raise ValueError(f"the window ({width:g} × {height:g} px) is smaller than 3 D ({3 * diameter_px:g} px)")
-    x = (table.x.to_numpy(np.float64) - window_px.x0) / diameter_px
-    y = (table.y.to_numpy(np.float64) - window_px.y0) / diameter_px
-    if not (np.isfinite(x).all() and np.isfinite(y).all()):
-        bad = int(np.flatnonzero(~(np.isfinite(x) & np.isfinite(y)))[0])
-        raise ValueError(f"frame {int(table.frame.iloc[bad])} has a NaN or infinite position")
-    margin = config.edge_margin_diameters
-    window = np.array([0.0, 0.0, width / diameter_px - 2 * margin, height / diameter_px - 2 * margin])
-    x, y = x - margin, y - margin
-    within = inside(x, y, window, 0.0)
-    table, x, y = table[within], x[within], y[within]
-    r_max = min(config.gofr_max_diameters, 0.99 * min(window[2], window[3]))
+    measurement = Measurement(diameter_px, window_px, config, phi)
+    x = table.x.to_numpy(np.float64)
+    y = table.y.to_numpy(np.float64)
+    finite = np.isfinite(x) & np.isfinite(y)
+    if not finite.all():
+        raise ValueError(f"frame {int(table.frame.iloc[np.flatnonzero(~finite)[0]])} has a NaN or infinite position")
     frame = table.frame.to_numpy()
     particle = table.particle.to_numpy() if "particle" in table else None
     order = np.argsort(frame, kind="stable")
     bounds = np.flatnonzero(np.diff(frame[order])) + 1
-    edges = np.arange(round(r_max / config.gofr_bin_diameters) + 1) * config.gofr_bin_diameters
-    frames = _Frames(contact=contact_weights(edges, config.contact_fit_diameters), g_sum=np.zeros(len(edges) - 1))
+    parts = [measurement.empty_cells()]
     for part in np.split(order, bounds) if len(order) else []:
-        points = np.column_stack([x[part], y[part]])
-        frames.add(int(frame[part[0]]), points, particle[part] if particle is not None else None, window, r_max, config)
-    frame_metrics = pd.DataFrame(frames.rows, columns=list(FRAME_COLUMNS))
-    g_mean = frames.g_sum / frames.g_frames if frames.g_frames else np.full(len(edges) - 1, np.nan)
-    gofr = pd.DataFrame({"r": 0.5 * (edges[1:] + edges[:-1]), "g": g_mean})
-    cells = frames.cells()
-    zeta_hist = _zeta_histogram(cells.zeta.to_numpy(), config)
-    bond_length = frames.bond_sum / frames.bond_count if frames.bond_count else float("nan")
-    movie = _movie_row(frame_metrics, frames, g_mean, bond_length, phi)
-    if particle is not None:
-        positions = pd.DataFrame({"frame": frame, "particle": particle, "x": x, "y": y})
-        gamma, gamma_err, segments = lindemann(positions, bond_length, config.min_track_frames, config.max_gap_frames)
-        cage, cage_err = cage_lindemann(frames.positions_of, frames.pairs_of, config.cage_lag_frames, bond_length)
-    else:
-        gamma = gamma_err = cage = cage_err = np.nan
-        segments = 0
-    movie.update(
-        gamma_m=gamma,
-        gamma_m_err=gamma_err,
-        gamma_cage=cage,
-        gamma_cage_err=cage_err,
-        bond_length=bond_length,
-        frames=float(len(frame_metrics)),
-        cells=float(frame_metrics.n_cells.sum()),
-        segments=float(segments),
-        masked_frames=float(sum(frames.masked.values())),
-    )
-    movie_metrics = pd.DataFrame([movie])[list(MOVIE_COLUMNS) + sorted(set(movie) - set(MOVIE_COLUMNS))]
-    attrs = {"diameter_px": float(diameter_px), "frame_px": [float(width), float(height)]}
-    if phi is not None:
-        attrs["phi"] = float(phi)
-    return MovieResult(frame_metrics, movie_metrics, gofr, zeta_hist, cells, frames.masked, config, attrs)
-
-
-def _zeta_histogram(zetas: np.ndarray, config: MetricsConfig) -> pd.DataFrame:
-    """P(ζ) of every kept cell, normalized over all of them (those beyond ``zeta_max`` included)."""
-    zeta_edges = np.arange(1.0, config.zeta_max + 0.5 * config.zeta_bin, config.zeta_bin)
-    density = np.histogram(zetas, bins=zeta_edges, density=False)[0].astype(np.float64)
-    if density.sum() > 0:
-        density /= len(zetas) * config.zeta_bin
-    return pd.DataFrame({"zeta": 0.5 * (zeta_edges[1:] + zeta_edges[:-1]), "p": density})
+        ids = particle[part] if particle is not None else None
+        parts.append(measurement.add(int(frame[part[0]]), x[part], y[part], ids))
+    return measurement.result(pd.concat(parts, ignore_index=True))
 
 
 def _movie_row(
-    frame_metrics: pd.DataFrame, frames: _Frames, g_mean: np.ndarray, bond_length: float, phi: float | None
+    frame_metrics: pd.DataFrame, contact: np.ndarray, g_mean: np.ndarray, phi: float | None
 ) -> dict[str, float]:
-    """The per-frame measures' means and correlated errors (:func:`correlated_error`), g(D) of the mean g(r), and
-    Henderson's contact value at ``phi``."""
+    """The per-frame measures' means and correlated errors (:func:`correlated_error`), g(D) of the mean g(r) (the
+    straight-line fit's ``contact`` weights), and Henderson's contact value at ``phi``."""
     movie = {"phi": float(phi) if phi is not None else np.nan}
     for name in ("psi6", "frac_a", "frac_b", "frac_c"):
         movie[name] = float(np.nanmean(frame_metrics[name])) if frame_metrics[name].notna().any() else np.nan
         movie[f"{name}_err"] = correlated_error(frame_metrics[name].to_numpy())
-    movie["g_contact"] = float(frames.contact @ g_mean)
+    movie["g_contact"] = float(contact @ g_mean)
     movie["g_contact_err"] = correlated_error(frame_metrics.g_contact.to_numpy())
     movie["g_contact_henderson"] = henderson_contact(phi) if phi is not None else np.nan
     return movie

@@ -171,6 +171,11 @@ class RunFile:
                     return dataset[()]
         return None
 
+    def columns(self, name: str) -> list[str]:
+        """A table's columns, in the order they were written, without reading it."""
+        with _open_for_reading(self.path) as handle:
+            return [str(column) for column in handle[self._table_path(name)].attrs["columns"]]
+
     def table_rows(self, name: str) -> int:
         """Number of rows of a table, without reading it."""
         with _open_for_reading(self.path) as handle:
@@ -263,7 +268,7 @@ class StreamedTable:
 def write_stage(
     path: str | os.PathLike[str],
     stage: str,
-    tables: Mapping[str, pd.DataFrame | StreamedTable],
+    tables: Mapping[str, pd.DataFrame | StreamedTable | Callable[[], pd.DataFrame]],
     attrs: Mapping[str, Any] | None = None,
     config_toml: str | None = None,
     late_attrs: Callable[[], Mapping[str, Any]] | None = None,
@@ -278,8 +283,10 @@ def write_stage(
     stage
         One of :data:`STAGES`. Its group and those of later stages are replaced.
     tables
-        Table name to DataFrame or :class:`StreamedTable`. A single table named like the stage is stored as the
-        stage's group itself (``/truth``); otherwise each table is a subgroup (``/metrics/gofr``).
+        Table name to DataFrame, :class:`StreamedTable`, or a function that returns the DataFrame once the tables
+        before it are written (a movie's measures, settled by streaming its per-cell table). A single table named
+        like the stage is stored as the stage's group itself (``/truth``); otherwise each table is a subgroup
+        (``/metrics/gofr``), written in the mapping's order.
     attrs
         Root attributes to set (scalars, strings or 1-D arrays).
     config_toml
@@ -324,7 +331,7 @@ def _write_run(
     stage: str,
     later: tuple[str, ...],
     previous: RunFile | None,
-    tables: Mapping[str, pd.DataFrame | StreamedTable],
+    tables: Mapping[str, pd.DataFrame | StreamedTable | Callable[[], pd.DataFrame]],
     attrs: Mapping[str, Any] | None,
     config_toml: str | None,
     late_attrs: Callable[[], Mapping[str, Any]] | None,
@@ -358,7 +365,9 @@ def _write_run(
             out.attrs[key] = value
 
 
-def _write_table(group: h5py.Group, frame: pd.DataFrame | StreamedTable) -> None:
+def _write_table(group: h5py.Group, frame: pd.DataFrame | StreamedTable | Callable[[], pd.DataFrame]) -> None:
+    if callable(frame):
+        frame = frame()
     if isinstance(frame, StreamedTable):
         _write_streamed_table(group, frame)
         return

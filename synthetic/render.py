@@ -17,10 +17,11 @@ limit N(μ, μ) above), read noise N(0, σ_r²). Digitization multiplies by the 
 clips to [0, 2^bits − 1] (``saturation``).
 
 Cramér–Rao bound: with pixel variance v_k (in DN²: g²(μ_k + σ_r²) + 1/12 for the effects that are on), the Fisher
-information of sphere i's centre is I_ab = Σ_k (∂μ_k/∂θ_a)(∂μ_k/∂θ_b)/v_k (Mortensen et al., Nat. Methods 7, 377
-(2010)), and crlb_x = √[I⁻¹]_xx. The derivative is that of the sphere's own term, L (A ∂f/∂θ − B ∂α/∂θ),
-averaged over the exposure; a sphere that another covers in projection is treated as if uncovered, and pixels
-clipped by saturation are counted as if they were not (both make the bound optimistic where they occur).
+information of sphere i's centre is I_ab = Σ_k κ_k (∂μ_k/∂θ_a)(∂μ_k/∂θ_b)/v_k (Mortensen et al., Nat. Methods 7,
+377 (2010)), and crlb_x = √[I⁻¹]_xx. The derivative is that of the sphere's own term, L (A ∂f/∂θ − B ∂α/∂θ),
+averaged over the exposure; a sphere that another covers in projection is treated as if uncovered (which makes the
+bound optimistic where it occurs). κ_k is 1, or with ``saturation`` the share of a pixel's information that
+clipping leaves, that of a censored normal value (the Tobit model): a pixel deep in saturation carries none.
 
 Randomness: frame n's noise comes from ``numpy.random.SeedSequence([seed, 2, n])`` (see :meth:`Camera.digitize`) and
 the plate texture from ``default_rng([seed, 1])``, so the same seed gives identical frames whatever the order or
@@ -266,9 +267,38 @@ def _fisher_blurred(
     return out
 
 
+@numba.njit(nogil=True, cache=True, error_model="numpy", inline="always")
+def _censored_information(mean, deviation, low, high):  # pragma: no cover - compiled
+    """The Fisher information about the mean of a normal pixel value clipped to [low, high], relative to the
+    unclipped 1/σ² (1 far from the limits, → 0 deep in saturation).
+
+    Notes
+    -----
+    With z = (limit − mean)/σ, the Tobit model's information (Amemiya, Econometrica 41, 997 (1973)):
+    Φ(z_h) − Φ(z_l) − z_h φ(z_h) + z_l φ(z_l) + φ(z_h)²/(1 − Φ(z_h)) + φ(z_l)²/Φ(z_l): the unclipped values' part
+    and that of the probability of landing on each limit.
+    """
+    z_high = (high - mean) / deviation
+    z_low = (low - mean) / deviation
+    if z_high > 8.0 and z_low < -8.0:
+        return 1.0
+    root2 = math.sqrt(2.0)
+    density_high = math.exp(-0.5 * z_high * z_high) / math.sqrt(2.0 * math.pi)
+    density_low = math.exp(-0.5 * z_low * z_low) / math.sqrt(2.0 * math.pi)
+    above = 0.5 * math.erfc(z_high / root2)
+    below = 0.5 * math.erfc(-z_low / root2)
+    value = (1.0 - above - below) - z_high * density_high + z_low * density_low
+    if above > 1e-300:
+        value += density_high * density_high / above
+    if below > 1e-300:
+        value += density_low * density_low / below
+    return min(max(value, 0.0), 1.0)
+
+
 @numba.njit(nogil=True, cache=True, error_model="numpy")
-def _fisher_weights(expected, light, lit, gain, shot, read_sq, quantum, out):  # pragma: no cover - compiled
-    """out = L² / max(g² (μ · shot + σ_r²) + quantum, 1e-12), in one pass (see :meth:`Camera.fisher_weights`)."""
+def _fisher_weights(expected, light, lit, gain, shot, read_sq, quantum, clipped, low, high, out):  # pragma: no cover
+    """out = L² κ / max(g² (μ · shot + σ_r²) + quantum, 1e-12), in one pass, with κ the share of the information
+    clipping to [low, high] DN leaves when ``clipped`` (see :meth:`Camera.fisher_weights`)."""
     height, width = expected.shape
     gain_sq = np.float32(gain * gain)
     shot_on = np.float32(1.0 if shot else 0.0)
@@ -279,6 +309,10 @@ def _fisher_weights(expected, light, lit, gain, shot, read_sq, quantum, out):  #
         for x in range(width):
             variance = gain_sq * (shot_on * max(expected[y, x], np.float32(0.0)) + read32) + quantum32
             weight = np.float32(1.0) / max(variance, floor)
+            if clipped:
+                weight *= np.float32(
+                    _censored_information(gain * expected[y, x], math.sqrt(max(variance, floor)), low, high)
+                )
             if lit:
                 weight *= light[y, x] * light[y, x]
             out[y, x] = weight
@@ -506,11 +540,14 @@ class Camera:
         return total
 
     def fisher_weights(self, expected_e: np.ndarray) -> np.ndarray:
-        """L²/v per pixel: the illumination squared over the noise variance v in DN² for the noise effects that are
-        on, v = g² (μ [shot noise] + σ_r² [read noise]) + 1/12 [quantization], at least 1e-12 (float32, a buffer
-        reused by the calling thread)."""
+        """L² κ/v per pixel: the illumination squared over the noise variance v in DN² for the noise effects that are
+        on, v = g² (μ [shot noise] + σ_r² [read noise]) + 1/12 [quantization], at least 1e-12, times κ, the share of
+        the information that clipping to the bit depth's range leaves [saturation] (float32, a buffer reused by the
+        calling thread). A pixel deep in saturation tells nothing of where a sphere is."""
         effects = self.scene.effects
         weights = self._scratch("weights", expected_e.shape)
+        # A recorded value rounds to the limit from half a step inside it.
+        step = 0.5 if effects.quantization else 0.0
         _fisher_weights(
             expected_e,
             self.light,
@@ -519,6 +556,9 @@ class Camera:
             effects.shot_noise,
             self.scene.optics.read_noise_e**2 if effects.read_noise else 0.0,
             1.0 / 12.0 if effects.quantization else 0.0,
+            effects.saturation,
+            step,
+            self.full_scale - step,
             weights,
         )
         return weights

@@ -165,6 +165,43 @@ def test_motion_blur_length_is_speed_times_exposure():
     assert centroid(moving)[0] == pytest.approx(250.0, abs=1e-3)
 
 
+@pytest.mark.parametrize(("mean", "deviation"), [(100.0, 5.0), (250.0, 5.0), (254.0, 3.0), (262.0, 5.0), (2.0, 3.0)])
+def test_clipped_pixel_information_is_that_of_the_censored_normal(mean, deviation):
+    """κ, the share of a pixel's Fisher information about its mean that clipping to [0.5, 254.5] DN leaves, against
+    E[score²] integrated numerically: the unclipped values' score (v − μ)/σ², and each limit's probability's."""
+    from scipy import integrate, stats
+
+    low, high = 0.5, 254.5
+    interior = integrate.quad(
+        lambda v: ((v - mean) / deviation**2) ** 2 * stats.norm.pdf(v, mean, deviation), low, high, points=[mean]
+    )[0]
+
+    def limit_part(log_probability):
+        step = 1e-4
+        score = (log_probability(mean + step) - log_probability(mean - step)) / (2 * step)
+        return math.exp(log_probability(mean)) * score**2
+
+    above = limit_part(lambda m: stats.norm.logsf(high, m, deviation))
+    below = limit_part(lambda m: stats.norm.logcdf(low, m, deviation))
+    expected = (interior + above + below) * deviation**2
+    assert render._censored_information(mean, deviation, low, high) == pytest.approx(expected, rel=1e-4, abs=1e-9)
+
+
+def test_saturated_spheres_have_a_larger_bound_than_the_unclipped_ones():
+    """A pixel deep in saturation tells nothing: the bound of an overexposed sphere counts its edge alone."""
+    spheres = frame((100.3, 120.6))
+    bright = ("optics.particle_e=6000", "effects.shot_noise=false")
+    clipped = Camera(small_scene(*bright))
+    unclipped = Camera(small_scene(*bright, "effects.saturation=false"))
+    clipped_x = clipped.crlb(spheres, clipped.expected(spheres))[0][0]
+    unclipped_x = unclipped.crlb(spheres, unclipped.expected(spheres))[0][0]
+    assert clipped_x > 1.2 * unclipped_x
+    dim = ("optics.particle_e=1000", "effects.shot_noise=false")
+    normal = Camera(small_scene(*dim)).crlb(spheres, Camera(small_scene(*dim)).expected(spheres))[0][0]
+    free = Camera(small_scene(*dim, "effects.saturation=false"))
+    assert normal == pytest.approx(free.crlb(spheres, free.expected(spheres))[0][0], rel=1e-6)
+
+
 def test_saturation_and_quantization():
     camera = Camera(small_scene("optics.particle_e=5000", *QUIET[:2]))
     image = camera.digitize(camera.expected(frame((100.0, 100.0))), 0)

@@ -5,7 +5,8 @@ The stages are one call each, importable from here (imported on first use, so th
 * :func:`detect_movie` — every sphere of every frame of a movie, and what detection decided (D, method, notes);
 * :func:`link_detections` — detections into trajectories;
 * :func:`measure` — the paper's measures of a movie from its tracks (or its ground truth);
-* :func:`run_movie` — all three on one movie;
+* :func:`run_movie` — all three on one movie, every table returned in memory;
+* :func:`run_into` — all three on one movie streamed into a run file, in the same memory for any length;
 * :func:`save` and :func:`open_run` — run files (each stage's result saved as its command saves it).
 
 The package never imports :mod:`synthetic`; the two meet only at the run file's data contract.
@@ -30,6 +31,7 @@ _API = {
     "MovieResult": "pipeline.metrics",
     "MetricsConfig": "pipeline.metrics",
     "run_movie": "pipeline.chain",
+    "run_into": "pipeline.chain",
     "MovieRun": "pipeline.chain",
     "open_run": "pipeline.store",
     "write_stage": "pipeline.store",

@@ -209,18 +209,19 @@ def measure_into(
     results: list[MovieResult] = []
 
     def cells() -> Iterator[pd.DataFrame]:
-        pending, held = [Measurement.empty_cells()], 0
+        pending: list[dict[str, np.ndarray]] = []
+        held = 0
         try:
             for frame, columns in frames:
                 part = measurement.add(frame, columns["x"], columns["y"], columns.get("particle"))
                 pending.append(part)
-                held += len(part)
+                held += len(part["frame"])
                 if held >= rows_per_chunk:
-                    yield pd.concat(pending, ignore_index=True)
-                    pending, held = [Measurement.empty_cells()], 0
+                    yield Measurement.cells_table(pending)
+                    pending, held = [], 0
         except ValueError as error:
             raise InputError(source, str(error)) from None
-        yield pd.concat(pending, ignore_index=True)
+        yield Measurement.cells_table(pending)
         results.append(measurement.result())
 
     def table(name: str) -> Callable[[], pd.DataFrame]:

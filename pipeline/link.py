@@ -337,7 +337,7 @@ class Linking:
             At a NaN or infinite position, naming the frame and the row.
         """
         rows_per_chunk = rows_per_chunk or ROWS_PER_CHUNK
-        pending: list[pd.DataFrame] = []
+        pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         held = 0
         for frame, columns in progress(frames, None) if progress else frames:
             positions = np.column_stack([columns["x"], columns["y"]])
@@ -349,32 +349,32 @@ class Linking:
                 grown = max(self.tracker.started, 2 * len(self.lengths))
                 self.lengths = np.concatenate([self.lengths, np.zeros(grown - len(self.lengths), np.int64)])
             np.add.at(self.lengths, ids, 1)
-            pending.append(
-                pd.DataFrame(
-                    {
-                        "frame": np.full(len(ids), frame, np.int64),
-                        "particle": ids,
-                        "x": positions[:, 0],
-                        "y": positions[:, 1],
-                    }
-                )
-            )
+            pending.append((np.full(len(ids), frame, np.int64), ids, positions))
             held += len(ids)
             self.rows += len(ids)
             self.frames += 1
             if held >= rows_per_chunk:
-                yield pd.concat(pending, ignore_index=True)
+                yield _tracks_chunk(pending)
                 pending, held = [], 0
-        if pending:
-            yield pd.concat(pending, ignore_index=True)
-        else:
-            yield pd.DataFrame(
-                {"frame": np.zeros(0, np.int64), "particle": np.zeros(0, np.int64), "x": np.zeros(0), "y": np.zeros(0)}
-            )
+        yield _tracks_chunk(pending)
 
     def lengths_of(self, chunk: pd.DataFrame) -> np.ndarray:
         """Each row's track length in frames, once every frame is linked (the ``length`` column of the tracks)."""
         return self.lengths[chunk.particle.to_numpy()]
+
+
+def _tracks_chunk(parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> pd.DataFrame:
+    """The tracks table (``frame, particle, x, y``) of frames' (frames, ids, positions), one DataFrame at once."""
+    parts = [(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2))), *parts]
+    positions = np.concatenate([part[2] for part in parts])
+    return pd.DataFrame(
+        {
+            "frame": np.concatenate([part[0] for part in parts]),
+            "particle": np.concatenate([part[1] for part in parts]).astype(np.int64),
+            "x": positions[:, 0],
+            "y": positions[:, 1],
+        }
+    )
 
 
 def plan_linking(

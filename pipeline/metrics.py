@@ -534,6 +534,15 @@ class SegmentSpread:
         return float(gamma), float(gamma * spread / (2.0 * msd)), segments
 
 
+def _positions_of(ids: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """Where each of ``wanted`` is in ``ids`` (unique), −1 where it is not."""
+    if not len(ids):
+        return np.full(len(wanted), -1, np.int64)
+    order = np.argsort(ids, kind="stable")
+    at = order[np.minimum(np.searchsorted(ids, wanted, sorter=order), len(ids) - 1)]
+    return np.where(ids[at] == wanted, at, -1)
+
+
 class CageSpread:
     """Zahn & Maret's γ_L(t) = <(Δu_i(t) − Δu_j(t))²> / (2 L²) over Voronoi bonds at lag ``lag`` frames, accumulated
     frame by frame: only the last ``lag`` frames' positions and bonds are held. Frames must come in increasing
@@ -551,8 +560,8 @@ class CageSpread:
             del self.held[old]
         if start is not None:
             start_ids, start_xy, start_pairs = start
-            at0 = pd.Index(start_ids).get_indexer(start_pairs.ravel())
-            at1 = pd.Index(ids).get_indexer(start_pairs.ravel())
+            at0 = _positions_of(start_ids, start_pairs.ravel())
+            at1 = _positions_of(ids, start_pairs.ravel())
             present = ((at0 >= 0) & (at1 >= 0)).reshape(-1, 2).all(axis=1)
             if present.any():
                 at0, at1 = at0.reshape(-1, 2)[present], at1.reshape(-1, 2)[present]
@@ -682,9 +691,12 @@ class Measurement:
         self.cage = CageSpread(config.cage_lag_frames)
         self.last_frame: int | None = None
 
-    def add(self, frame: int, x_px: np.ndarray, y_px: np.ndarray, particle: np.ndarray | None = None) -> pd.DataFrame:
+    def add(
+        self, frame: int, x_px: np.ndarray, y_px: np.ndarray, particle: np.ndarray | None = None
+    ) -> dict[str, np.ndarray]:
         """Measure one frame, its positions in px (and, for the Lindemann ratios, its particle ids); frames in
-        increasing order. Returns the frame's rows of the per-cell table (:meth:`empty_cells` has its columns).
+        increasing order. Returns the frame's rows of the per-cell table, column by column (:meth:`cells_table`
+        joins them).
 
         Raises
         ------
@@ -709,7 +721,7 @@ class Measurement:
         points = points[within]
         ids = np.asarray(particle)[within] if particle is not None else None
         if not len(points):
-            return self.empty_cells()
+            return self.cells_columns()
         config = self.config
         cells = voronoi_cells(points, self.window, config.duplicate_diameters)
         if cells.masked:
@@ -746,30 +758,35 @@ class Measurement:
             self.segments.add(frame, ids, points)
             self.cage.add(frame, ids, points, ids[cells.pairs])
         labels = ids if ids is not None else np.arange(len(points))
-        return pd.DataFrame(
-            {
-                "frame": np.full(n_cells, frame, dtype=np.int64),
-                "particle": labels[kept].astype(np.int64),
-                "zeta": zeta,
-                "neighbours": cells.neighbours[kept],
-                "psi6_abs": np.abs(psi6),
-                "psi6_arg": np.angle(psi6),
-            }
+        return self.cells_columns(
+            np.full(n_cells, frame, dtype=np.int64), labels[kept], zeta, cells.neighbours[kept], psi6
         )
 
     @staticmethod
-    def empty_cells() -> pd.DataFrame:
-        """The per-cell table with no rows: frame, particle, ζ, neighbour count, |ψ6| and arg ψ6 of a kept cell."""
-        return pd.DataFrame(
-            {
-                "frame": np.zeros(0, np.int64),
-                "particle": np.zeros(0, np.int64),
-                "zeta": np.zeros(0),
-                "neighbours": np.zeros(0, np.int64),
-                "psi6_abs": np.zeros(0),
-                "psi6_arg": np.zeros(0),
-            }
-        )
+    def cells_columns(
+        frame: np.ndarray | None = None,
+        particle: np.ndarray | None = None,
+        zeta: np.ndarray | None = None,
+        neighbours: np.ndarray | None = None,
+        psi6: np.ndarray | None = None,
+    ) -> dict[str, np.ndarray]:
+        """Rows of the per-cell table by column: frame, particle, ζ, neighbour count, |ψ6| and arg ψ6 of each kept
+        cell (none without arguments)."""
+        psi6 = np.zeros(0, complex) if psi6 is None else psi6
+        return {
+            "frame": np.zeros(0, np.int64) if frame is None else frame,
+            "particle": np.zeros(0, np.int64) if particle is None else particle.astype(np.int64),
+            "zeta": np.zeros(0) if zeta is None else zeta,
+            "neighbours": np.zeros(0, np.int64) if neighbours is None else neighbours.astype(np.int64),
+            "psi6_abs": np.abs(psi6),
+            "psi6_arg": np.angle(psi6),
+        }
+
+    @classmethod
+    def cells_table(cls, parts: list[dict[str, np.ndarray]]) -> pd.DataFrame:
+        """The per-cell table of the frames' rows that :meth:`add` returned."""
+        parts = [cls.cells_columns(), *parts]
+        return pd.DataFrame({name: np.concatenate([part[name] for part in parts]) for name in parts[0]})
 
     def result(self, cells: pd.DataFrame | None = None) -> MovieResult:
         """The movie's measures once every frame is in; ``cells`` is the per-cell table if it was gathered (a
@@ -799,7 +816,7 @@ class Measurement:
             masked_frames=float(sum(self.masked.values())),
         )
         movie_metrics = pd.DataFrame([movie])[list(MOVIE_COLUMNS) + sorted(set(movie) - set(MOVIE_COLUMNS))]
-        cells = self.empty_cells() if cells is None else cells
+        cells = self.cells_table([]) if cells is None else cells
         return MovieResult(frame_metrics, movie_metrics, gofr, zeta_hist, cells, self.masked, self.config, self.attrs)
 
     @property
@@ -849,11 +866,11 @@ def measure(
     particle = table.particle.to_numpy() if "particle" in table else None
     order = np.argsort(frame, kind="stable")
     bounds = np.flatnonzero(np.diff(frame[order])) + 1
-    parts = [measurement.empty_cells()]
+    parts = []
     for part in np.split(order, bounds) if len(order) else []:
         ids = particle[part] if particle is not None else None
         parts.append(measurement.add(int(frame[part[0]]), x[part], y[part], ids))
-    return measurement.result(pd.concat(parts, ignore_index=True))
+    return measurement.result(measurement.cells_table(parts))
 
 
 def _movie_row(

@@ -18,7 +18,8 @@ every table smaller (:data:`QUICK` against :data:`FULL`). The stages:
 * **metrics** — every per-frame measure against freud's Voronoi, ψ6 and g(r) on the same frames, and the movie's
   standard errors against the frames averaged;
 * **chain** — ``grainpipe run`` and the three stage commands as a user runs them, start-up included, on the
-  camera's movies of 84 to 8400 frames, against the raw decode and the camera's 840 frames/s, with peak memory.
+  camera's movies of 84 to 8400 frames, against the raw decode and the camera's 840 frames/s, with peak memory;
+* **memory** — peak memory of detect → link → metrics on movies of 1 000 to 100 000 frames rendered as they are read.
 
 trackpy and freud come with the ``bench`` extra. Each timing is the median of several interleaved repeats, so that
 load from other processes on a shared machine hits the anchor and the measurement alike.
@@ -55,6 +56,7 @@ from pipeline.parallel import default_workers, ordered_map
 from pipeline.particle_model import build_templates, draw_sphere
 from pipeline.readers import MappedMovie, Selection, open_movie
 from pipeline.store import atomic_file, write_stage
+from synthetic import long_movie
 from synthetic.movie import MovieWriter
 from synthetic.render import Camera, look_for, render_movie
 from synthetic.report import Table, Tradeoff, compare, write_report
@@ -1091,7 +1093,44 @@ def _chain_parts(repeats: int, movie: Path, diameter: float, frames: int) -> Tab
     )
 
 
-STAGES = ("simulate", "render", "detect", "link", "metrics", "chain")
+STAGES = ("simulate", "render", "detect", "link", "metrics", "chain", "memory")
+
+
+def bench_memory(lengths: Sequence[int]) -> list[Table]:
+    """Peak memory of detect → link → metrics against the movie's length: the lattice movie of
+    :mod:`synthetic.long_movie`, rendered as it is read (never stored), streamed through the chain
+    (:func:`pipeline.chain.run_into`) in a process of its own, once per length."""
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        run_file = Path(folder) / "run.h5"
+        for frames in lengths:
+            run_file.unlink(missing_ok=True)
+            wall, peak = timed_command([sys.executable, "-m", "synthetic.long_movie", str(frames), str(run_file)])
+            rows.append(
+                {
+                    "frames": frames,
+                    "wall s": wall,
+                    "frames/s": frames / wall,
+                    "peak memory (MB)": peak,
+                    "run file (MB)": run_file.stat().st_size / 1e6,
+                }
+            )
+    table = pd.DataFrame(rows)
+    shortest = table["peak memory (MB)"].iloc[0]
+    table["peak / shortest's"] = table["peak memory (MB)"] / shortest
+    scene = long_movie.memory_scene()
+    return [
+        Table(
+            "memory",
+            f"Peak memory against length: a lattice movie ({scene.camera.sensor_px[0]} × {scene.camera.sensor_px[1]} "
+            f"px, D = {scene.diameter_px:.1f} px, about {len(long_movie.lattice_sites(scene, 0.75))} spheres) "
+            "rendered as it is read, through detect → link → metrics streamed into one run file; one run per length",
+            table,
+            note="Each stage writes its table chunk by chunk and the next reads it back frame by frame; the measures "
+            "keep only running sums, the open track segments and the cage lag's frames. The peak is the process's "
+            "VmHWM, start-up and libraries included; the run file grows with the movie, memory does not.",
+        )
+    ]
 
 
 @dataclass(frozen=True)
@@ -1111,10 +1150,13 @@ class BenchSize:
     settled_errors: bool
     chain_lengths: tuple[int, ...]
     chain_repeats: int
+    memory_lengths: tuple[int, ...]
 
 
-FULL = BenchSize(3, 200, 84, 84, 840, 40, (0.50, 0.72, 0.80), 84, 84, 840, True, (84, 840, 8400), 3)
-QUICK = BenchSize(2, 50, 12, 20, 42, 6, (0.72,), 16, 24, 168, False, (840,), 1)
+FULL = BenchSize(
+    3, 200, 84, 84, 840, 40, (0.50, 0.72, 0.80), 84, 84, 840, True, (84, 840, 8400), 3, (1_000, 10_000, 100_000)
+)
+QUICK = BenchSize(2, 50, 12, 20, 42, 6, (0.72,), 16, 24, 168, False, (840,), 1, (1_000, 4_000))
 
 
 def stage_tables(stage: str, size: BenchSize, grainpipe: Sequence[str]) -> list[Table]:
@@ -1129,6 +1171,8 @@ def stage_tables(stage: str, size: BenchSize, grainpipe: Sequence[str]) -> list[
         return bench_link(size.repeats, size.linked_frames)
     if stage == "metrics":
         return bench_metrics(size.repeats, size.measured_frames, size.error_frames, size.settled_errors)
+    if stage == "memory":
+        return bench_memory(size.memory_lengths)
     return bench_chain(size.chain_repeats, size.chain_lengths, grainpipe)
 
 

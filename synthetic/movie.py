@@ -35,7 +35,7 @@ def check_movie_target(path: Path, dtype: np.dtype, codec: str) -> None:
     if codec not in AVI_CODECS:
         raise InputError("--codec", f"'{codec}' is not one of {', '.join(AVI_CODECS)}")
     if suffix == ".avi" and np.dtype(dtype) != np.uint8:
-        raise InputError(path, "AVI holds 8-bit frames only: write 12-bit or floating-point frames to .tif or .h5")
+        raise InputError(path, "AVI holds 8-bit frames only: write 12-, 16-bit or floating-point frames to .tif or .h5")
     if suffix in (".tif", ".tiff") and np.dtype(dtype) == np.float32:
         raise InputError(path, "frames without quantization or saturation are floating point: write them to .h5")
 

@@ -454,7 +454,8 @@ class Camera:
 
     @staticmethod
     def output_dtype(scene: Scene) -> np.dtype:
-        """uint8 or uint16 frames for an 8- or 12-bit camera; float32 without quantization or saturation."""
+        """uint8 frames for an 8-bit camera, uint16 for a 12- or 16-bit one; float32 without quantization or
+        saturation."""
         if scene.effects.quantization and scene.effects.saturation:
             return np.dtype(np.uint8 if scene.camera.bit_depth == 8 else np.uint16)
         return np.dtype(np.float32)

@@ -79,7 +79,8 @@ class Camera:
     """The camera: its field of view (a rectangle of the cell, in mm, centred at ``center_mm`` from the cell's
     centre), its sensor in pixels (square pixels), frame rate and exposure, and how it digitizes.
 
-    ``gain_dn_per_e`` converts photo-electrons to digital numbers; ``bit_depth`` 12 is stored in 16-bit words.
+    ``gain_dn_per_e`` converts photo-electrons to digital numbers; ``bit_depth`` 12 and 16 are stored in 16-bit
+    words.
     ``look`` picks the particle model of :mod:`synthetic.optics`; ``supersample`` is the number of samples per pixel
     and axis with which the model is integrated over each pixel's area (the renderer's accuracy knob).
     """
@@ -89,7 +90,7 @@ class Camera:
     center_mm: tuple[float, float]
     sensor_px: tuple[int, int] = bounded(ge=8)
     exposure_s: float = bounded(gt=0)
-    bit_depth: Literal[8, 12]
+    bit_depth: Literal[8, 12, 16]
     gain_dn_per_e: float = bounded(gt=0)
     look: Literal["disk", "gaussian", "specular"]
     supersample: int = bounded(ge=1, le=32)
@@ -138,7 +139,9 @@ class Run:
     """How long and how finely to simulate.
 
     ``substeps`` physics steps per camera frame set the accuracy (overlap) and the cost; the bath kicks every
-    ``kick_interval`` steps (its statistics are exact for any interval). The start is compressed
+    ``kick_interval`` steps (its statistics are exact for any interval). ``start = "lattice"`` starts the spheres at
+    full size on a perfect triangular lattice (:func:`synthetic.start.lattice_start`); the default ``"disordered"``
+    start is compressed
     from a dilute random packing to a dense fluid over ``compression_s``, then, above φ = 0.68, at
     ``freezing_rate_per_s`` (see :func:`synthetic.simulate.compression_schedule`); then the layer runs until its
     granular temperature is steady: the mean over the last ``steady_window_s`` differs from the mean over the window
@@ -148,6 +151,7 @@ class Run:
     """
 
     frames: int = bounded(ge=1)
+    start: Literal["disordered", "lattice"]
     substeps: int = bounded(ge=1)
     solver_iterations: int = bounded(ge=1)
     kick_interval: int = bounded(ge=1)
@@ -285,14 +289,14 @@ class Scene:
 
 def scene_path(path: str | os.PathLike[str]) -> Path:
     """A scene file: ``path`` itself, or, where no such file exists, the scene of that name shipped with grainpipe
-    (``small`` or ``small.toml`` is ``configs/scenes/small.toml``), so that an installed grainpipe runs its scenes
-    from any folder."""
+    (``small`` or ``small.toml`` is ``configs/scenes/small.toml``, ``hard/dim`` is ``configs/scenes/hard/dim.toml``),
+    so that an installed grainpipe runs its scenes from any folder."""
     path = Path(path)
-    if path.exists():
+    if path.exists() or path.is_absolute():
         return path
-    shipped = defaults_folder() / "scenes" / path.name
+    shipped = defaults_folder() / "scenes" / path
     for candidate in (shipped, shipped.with_name(shipped.name + ".toml")):
-        if path.parent == Path(".") and candidate.is_file():
+        if candidate.is_file():
             return candidate
     return path
 

@@ -37,9 +37,10 @@ import pymunk
 import pymunk.batch as batch
 from scipy.spatial import cKDTree
 
+from pipeline.errors import InputError
 from pipeline.progress import NoProgress
 from synthetic.scene import BUMP_DIAMETERS, BUMP_SPACING, Scene
-from synthetic.start import START_PHI, disordered_start, start_scale
+from synthetic.start import START_PHI, disordered_start, lattice_start, start_scale
 
 MS_PER_S = 1000.0
 HEIGHT_LEVELS = 4
@@ -407,13 +408,26 @@ def draw_diameters(scene: Scene, rng: np.random.Generator) -> np.ndarray:
 
 
 def start_layer(scene: Scene, rng: np.random.Generator) -> DrivenLayer:
-    """The layer at its disordered start: diameters drawn, positions relaxed at the dilute packing's scale
-    (:func:`synthetic.start.disordered_start`), inside the smooth wall or the bumps' inner edge."""
+    """The layer at its start, inside the smooth wall or the bumps' inner edge, diameters drawn: disordered,
+    positions relaxed at the dilute packing's scale (:func:`synthetic.start.disordered_start`), or on a perfect
+    triangular lattice at full size (``run.start = "lattice"``, :func:`synthetic.start.lattice_start`).
+
+    Raises
+    ------
+    InputError
+        For a lattice that cannot hold the scene's spheres without overlap.
+    """
     diameters = draw_diameters(scene, rng)
-    scale = start_scale(scene.particles.phi)
     inner = scene.wall_radius_mm
     if scene.cell.wall == "bumpy":
         inner = min(inner, scene.cell.radius_mm - BUMP_DIAMETERS[1] / 2.0 * scene.particles.diameter_mm)
+    if scene.run.start == "lattice":
+        try:
+            positions = lattice_start(inner, diameters)
+        except ValueError as error:
+            raise InputError("particles.phi", f"{scene.particles.phi:g} cannot start as a lattice: {error}") from None
+        return DrivenLayer(scene, positions, diameters, rng, scale=1.0)
+    scale = start_scale(scene.particles.phi)
     positions = disordered_start(inner, diameters * scale, rng)
     return DrivenLayer(scene, positions, diameters, rng, scale=scale)
 
@@ -448,7 +462,7 @@ def simulate(scene: Scene, progress: Callable[..., Any] | None = None) -> Simula
     window = max(1, math.ceil(scene.run.steady_window_s * fps))
     bar = progress or NoProgress
 
-    schedule = compression_schedule(scene)
+    schedule = compression_schedule(scene) if scene.run.start == "disordered" else []
     with bar(total=len(schedule), desc="compress") as ticker:
         for phi, in_fluid in schedule:
             layer.set_scale(math.sqrt(phi / scene.particles.phi))

@@ -1,4 +1,4 @@
-"""A disordered, overlap-free start for the driven layer.
+"""The driven layer's start: disordered and overlap-free (the default), or a perfect triangular lattice.
 
 Positions are drawn uniformly in the cell, so no lattice is inherited, and relaxed at a reduced diameter (a dilute
 packing) by removing overlaps pair by pair. The simulation then compresses the spheres to their full size while the
@@ -92,3 +92,48 @@ def disordered_start(
         outside = centre_distance > limit
         positions[outside] *= (limit[outside] / centre_distance[outside])[:, None]
     raise RuntimeError(f"no overlap-free start after {max_sweeps} sweeps (worst overlap {worst:.3g} mm)")
+
+
+def lattice_start(wall_radius: float, diameters: np.ndarray) -> np.ndarray:
+    """The N sites of a perfect triangular lattice nearest the cell's centre, its spacing the largest at which N
+    sites fit with every outline inside the wall.
+
+    Parameters
+    ----------
+    wall_radius
+        Radius of the disk that holds the spheres' outlines (mm).
+    diameters
+        Diameter of each sphere (mm), shape (N,).
+
+    Returns
+    -------
+    numpy.ndarray
+        Positions, shape (N, 2), in mm from the cell's centre; sphere k on the k-th site from the centre.
+
+    Raises
+    ------
+    ValueError
+        If the spacing that fits N sites is below the largest diameter (the spheres would overlap).
+    """
+    count = len(diameters)
+    reach = wall_radius - float(diameters.max()) / 2.0
+
+    def sites(spacing: float) -> np.ndarray:
+        size = int(reach / spacing) + 2
+        rows, columns = np.mgrid[-size : size + 1, -size : size + 1]
+        x = spacing * (columns + 0.5 * (rows % 2))
+        y = spacing * np.sqrt(3.0) / 2.0 * rows
+        points = np.column_stack([x.ravel(), y.ravel()])
+        distance = np.hypot(points[:, 0], points[:, 1])
+        return points[distance <= reach][np.argsort(distance[distance <= reach], kind="stable")]
+
+    low, high = float(diameters.max()) * 0.5, 2.0 * reach
+    for _ in range(60):  # bisection on the spacing: the number of sites that fit falls as it grows
+        middle = 0.5 * (low + high)
+        low, high = (middle, high) if len(sites(middle)) >= count else (low, middle)
+    if low < float(diameters.max()):
+        raise ValueError(
+            f"{count} spheres on a triangular lattice in the cell would be {low:.4g} mm apart, closer than their "
+            f"diameter {float(diameters.max()):.4g} mm"
+        )
+    return sites(low)[:count]

@@ -194,6 +194,13 @@ def test_run_gives_what_the_three_commands_give_and_run_movie_the_same(tmp_path,
     assert result.tracks.table.equals(other.table("tracks"))
     assert result.metrics.movie_metrics.equals(other.table("movie_metrics"))
     assert float(result.metrics.movie_metrics.phi.iloc[0]) == 0.72
+    for name in ("frame_metrics", "gofr", "zeta_hist", "cells"):
+        assert getattr(result.metrics, name).equals(other.table(name)), name
+
+    streamed = tmp_path / "streamed.h5"
+    measures = pipeline.run_into(movie[1], streamed, {"link": {"memory": 1}}, diameter_px=40.65, phi=0.72)
+    assert measures.movie_metrics.equals(other.table("movie_metrics"))
+    assert all(open_run(streamed).table(name).equals(other.table(name)) for name in one.tables())
 
 
 def test_run_refuses_a_configuration_table_that_names_no_stage(tmp_path, movie, capsys):

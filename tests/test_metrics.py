@@ -199,6 +199,59 @@ def test_lindemann_ratio_of_a_lattice_shaken_in_phase_is_amplitude_over_spacing(
     assert result.psi6 == pytest.approx(1.0, abs=1e-12) and result.frac_a == 1.0
 
 
+def _segment_lindemann(table: pd.DataFrame, bond_length: float, min_frames: int, max_gap: int) -> float:
+    """γ_m computed directly: each particle's rows cut at gaps beyond ``max_gap`` frames, each long enough segment's
+    mean square about its own mean, weighted by its rows."""
+    weighted, rows = 0.0, 0
+    for _, part in table.sort_values(["particle", "frame"]).groupby("particle"):
+        cuts = np.flatnonzero(np.diff(part.frame.to_numpy()) > max_gap) + 1
+        for segment in np.split(part[["x", "y"]].to_numpy(), cuts):
+            if len(segment) >= min_frames:
+                weighted += ((segment - segment.mean(axis=0)) ** 2).sum()
+                rows += len(segment)
+    return float(np.sqrt(weighted / rows) / bond_length)
+
+
+def test_lindemann_ratio_streamed_is_that_of_each_segment_computed_whole():
+    """Tracks with gaps shorter and longer than max_gap, particles that leave and come back and ids far from 0, in a
+    movie long enough for the stale segments to be released as it streams: the running sums give the direct γ_m."""
+    rng = np.random.default_rng(11)
+    sites = triangular(10, 10, 24.0) + 40.0
+    parts = []
+    for frame in range(700):
+        present = rng.random(len(sites)) > 0.04
+        present[:5] = (frame // 90) % 2 == 0  # five spheres gone for 90 frames at a time: new segments
+        moved = sites + rng.normal(0.0, 0.8, sites.shape) + 0.002 * frame
+        ids = 10**9 + 7 * np.arange(len(sites))
+        parts.append(pd.DataFrame({"frame": frame, "particle": ids, "x": moved[:, 0], "y": moved[:, 1]})[present])
+    table = pd.concat(parts, ignore_index=True)
+    result = measure(table, 20.0, Window.of_frame(300, 270), CONFIG).movie_metrics.iloc[0]
+    margin = CONFIG.edge_margin_diameters
+    x, y = table.x / 20.0 + 0.5 / 20.0 - margin, table.y / 20.0 + 0.5 / 20.0 - margin
+    width, height = 300 / 20.0 - 2 * margin, 270 / 20.0 - 2 * margin
+    seen = table.assign(x=x, y=y)[(x >= 0) & (x <= width) & (y >= 0) & (y <= height)]
+    expected = _segment_lindemann(seen, result.bond_length, CONFIG.min_track_frames, CONFIG.max_gap_frames)
+    assert result.gamma_m == pytest.approx(expected, rel=1e-10)
+    assert result.segments > len(sites)
+
+
+def test_metrics_of_a_run_file_stream_with_the_answer_of_the_table_in_memory(tmp_path):
+    """``grainpipe metrics`` reads the tracks frame by frame and writes the per-cell table in chunks; its tables are
+    those :func:`measure` gives for the whole table at once."""
+    table = _frames(triangular(12, 12, spacing=22.0) + 30.0, 60, np.random.default_rng(5), 1.5)
+    run = tmp_path / "run.h5"
+    write_stage(run, "truth", {"truth": table}, attrs={"diameter_px": 20.0, "sensor_px": [300, 250], "phi": 0.7})
+    write_stage(run, "tracks", {"tracks": table})
+    from pipeline.chain import measure_into
+
+    frames = open_run(run).frames("tracks", ["particle", "x", "y"])
+    measure_into(run, frames, 20.0, (300, 250), CONFIG, phi=0.7, rows_per_chunk=500)
+    whole = measure(table, 20.0, (300, 250), CONFIG, phi=0.7)
+    stored = open_run(run)
+    for name, expected in whole.tables().items():
+        pd.testing.assert_frame_equal(stored.table(name), expected, check_exact=True)
+
+
 def _cli(*args: str) -> subprocess.CompletedProcess:
     command = [sys.executable, "-c", "from pipeline.cli import entry; entry()", *args]
     return subprocess.run(command, capture_output=True, text=True)

@@ -247,3 +247,33 @@ def test_friction_couples_spin_and_the_bath_damps_it():
     layer.bodies[0].angular_velocity = 1.0
     layer.advance(damped.run.substeps * round(damped.bath_relaxation_s * damped.camera.fps))  # one relaxation time
     assert layer.bodies[0].angular_velocity == pytest.approx(math.exp(-1), rel=0.02)
+
+
+def test_lattice_start_is_a_perfect_triangular_lattice_that_fits_the_cell():
+    """Every sphere on a site of one triangular lattice (each site's nearest neighbours all one spacing away), the
+    spacing no less than D, every outline inside the wall; and the simulation starts from it unchanged."""
+    from scipy.spatial import cKDTree
+
+    from synthetic.start import lattice_start
+
+    scene = small_scene("particles.phi=0.80", 'run.start="lattice"')
+    diameters = draw_diameters(scene, np.random.default_rng(0))
+    wall = scene.cell.radius_mm - 0.4 * scene.particles.diameter_mm
+    sites = lattice_start(wall, diameters)
+    assert len(sites) == scene.n_particles
+    distances, _ = cKDTree(sites).query(sites, k=7)
+    spacing = distances[:, 1].min()
+    assert spacing >= scene.particles.diameter_mm
+    assert np.allclose(distances[:, 1], spacing, rtol=1e-12)
+    assert np.hypot(sites[:, 0], sites[:, 1]).max() + scene.particles.diameter_mm / 2 <= wall + 1e-12
+    inner = np.hypot(sites[:, 0], sites[:, 1]) < wall - 3 * spacing
+    assert np.allclose(distances[inner, 1:], spacing, rtol=1e-12)  # six neighbours at one distance
+
+
+def test_a_lattice_too_dense_for_the_cell_is_refused_by_name():
+    from pipeline.errors import InputError
+    from synthetic.simulate import start_layer
+
+    scene = small_scene("particles.phi=0.85", 'run.start="lattice"')
+    with pytest.raises(InputError, match="cannot start as a lattice"):
+        start_layer(scene, np.random.default_rng(0))

@@ -57,6 +57,11 @@ def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: flo
     return float(best.x)
 
 
+DISK_MIN_SPACINGS = 0.8
+"""A bright-disk fit of at least this many spacings (:func:`spacing_px`) took the spheres themselves, not a feature
+inside them: near close packing, where neighbours touch all round, their mean image's outline merges with the
+neighbours' and lies too far out."""
+
 OUTLINE_DISAGREEMENT = 0.1
 """An outline D (:func:`estimate_outline_diameter`) further than this fraction from the
 bright-disk fit's shows that the fit took a feature inside the spheres (a highlight) for them."""
@@ -65,8 +70,9 @@ bright-disk fit's shows that the fit took a feature inside the spheres (a highli
 def estimated_diameter(frame: np.ndarray, config: DetectConfig) -> tuple[float, str]:
     """D in px for a movie whose D is not known, and how it was found: the bright-disk fit
     (:func:`estimate_diameter`), unless the outline of the spheres' mean image
-    (:func:`estimate_outline_diameter`) differs from it by more than :data:`OUTLINE_DISAGREEMENT` — the specular
-    look, whose highlight the disk fit takes for a small disk.
+    (:func:`estimate_outline_diameter`) differs from it by more than :data:`OUTLINE_DISAGREEMENT` and the disk fit is
+    narrower than :data:`DISK_MIN_SPACINGS` of the spheres' spacing — the specular look, whose highlight the disk fit
+    takes for a small disk.
 
     Raises
     ------
@@ -76,7 +82,13 @@ def estimated_diameter(frame: np.ndarray, config: DetectConfig) -> tuple[float, 
     disk = estimate_diameter(frame, config)
     outline = estimate_outline_diameter(frame, config.separation_diameters, config.threshold)
     if outline is not None and abs(disk - outline) > OUTLINE_DISAGREEMENT * outline:
-        return outline, f"the outline of the spheres' mean image; the bright-disk fit gave {disk:.2f} px"
+        spacing = spacing_px(frame)
+        if spacing is None or disk < DISK_MIN_SPACINGS * spacing:
+            return outline, f"the outline of the spheres' mean image; the bright-disk fit gave {disk:.2f} px"
+        return (
+            disk,
+            f"the bright-disk fit, as wide as the spheres' spacing ({spacing:.1f} px; the outline gave {outline:.2f})",
+        )
     return disk, "the bright-disk fit"
 
 

@@ -87,6 +87,7 @@ def run_movie(
     frames: tuple[int, int | None] | None = None,
     region: tuple[tuple[int, int], tuple[int, int]] | None = None,
     workers: int | None = None,
+    fps: float | None = None,
     on_stage: Callable[[str], None] | None = None,
 ) -> MovieRun:
     """Detect, link and measure one movie, as ``grainpipe run`` does.
@@ -99,7 +100,7 @@ def run_movie(
         A table per stage (:data:`STAGE_SECTIONS`) over the defaults (:func:`run_settings`).
     phi
         The movie's filling fraction, kept beside its measures.
-    method, diameter_px, frames, region, workers
+    method, diameter_px, frames, region, workers, fps
         As :func:`pipeline.detect.detect_movie` takes them.
     on_stage
         Called with each stage's name (``detect``, ``link``, ``metrics``) as it starts: a sweep's progress.
@@ -113,7 +114,14 @@ def run_movie(
     say = on_stage or (lambda stage: None)
     say("detect")
     found = detect_movie(
-        movie, settings["detect"], method=method, diameter_px=diameter_px, frames=frames, region=region, workers=workers
+        movie,
+        settings["detect"],
+        method=method,
+        diameter_px=diameter_px,
+        frames=frames,
+        region=region,
+        workers=workers,
+        fps=fps,
     )
     if found.broken:
         raise InputError(str(found.attrs.get("input_path", "the movie")), found.broken)
@@ -244,6 +252,7 @@ def run_into(
     frames: tuple[int, int | None] | None = None,
     region: tuple[tuple[int, int], tuple[int, int]] | None = None,
     workers: int | None = None,
+    fps: float | None = None,
 ) -> MovieResult:
     """Detect, link and measure one movie into the run file ``target``, each stage streamed through the file, in
     memory that does not grow with the movie's length; the arguments are those of :func:`run_movie`. Returns the
@@ -257,7 +266,7 @@ def run_into(
     settings = run_settings(config)
     target = Path(target)
     plan = plan_detection(
-        movie, settings["detect"], method=method, diameter_px=diameter_px, frames=frames, region=region
+        movie, settings["detect"], method=method, diameter_px=diameter_px, frames=frames, region=region, fps=fps
     )
     with plan.movie:
         fingerprint = file_fingerprint(movie) if isinstance(movie, (str, os.PathLike)) and Path(movie).is_file() else {}

@@ -102,6 +102,9 @@ def _add_detection_options(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--method", choices=METHODS, help=METHOD_HELP)
     parser.add_argument(
+        "--fps", type=float, help="frame rate, for a movie that does not record it (TIFF stacks, image folders)"
+    )
+    parser.add_argument(
         "--workers",
         type=int,
         metavar="N",
@@ -154,6 +157,7 @@ def _detect_into(target: Path, args: argparse.Namespace, settings: dict, source:
         region=region,
         source=source,
         look_check=not args.quiet,
+        fps=args.fps,
     )
     with plan.movie:
         say_notes(plan.notes, args)

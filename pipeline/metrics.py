@@ -29,6 +29,7 @@ Per-movie uncertainties of per-frame measures use the integrated autocorrelation
 from __future__ import annotations
 
 import math
+from array import array
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -551,7 +552,7 @@ class CageSpread:
     def __init__(self, lag: int) -> None:
         self.lag = lag
         self.held: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-        self.values: list[float] = []
+        self.values = array("d")
 
     def add(self, frame: int, ids: np.ndarray, xy: np.ndarray, pairs: np.ndarray) -> None:
         """One frame's particle ids, positions (D) and the particle-id pairs of its kept cells' bonds."""
@@ -575,7 +576,7 @@ class CageSpread:
         """γ_L and its standard error over the start frames (:func:`correlated_error`)."""
         if not self.values:
             return float("nan"), float("nan")
-        values = np.asarray(self.values) / (2.0 * bond_length**2)
+        values = np.frombuffer(self.values, np.float64) / (2.0 * bond_length**2)
         return float(np.mean(values)), correlated_error(values)
 
 
@@ -678,7 +679,9 @@ class Measurement:
         self.edges = np.arange(round(self.r_max / config.gofr_bin_diameters) + 1) * config.gofr_bin_diameters
         self.contact = contact_weights(self.edges, config.contact_fit_diameters)
         self.zeta_edges = np.arange(1.0, config.zeta_max + 0.5 * config.zeta_bin, config.zeta_bin)
-        self.rows: list[tuple] = []
+        # Eight bytes a number, a frame's row at a time: the one part of a movie's measurement that grows with it.
+        self.row_counts = array("q")
+        self.row_values = array("d")
         self.g_sum = np.zeros(len(self.edges) - 1)
         self.g_frames = 0
         self.zeta_counts = np.zeros(len(self.zeta_edges) - 1)
@@ -740,11 +743,9 @@ class Measurement:
         self.zeta_counts += np.histogram(zeta, bins=self.zeta_edges)[0]
         self.cell_count += n_cells
         psi6 = cells.psi6[kept]
-        self.rows.append(
+        self.row_counts.extend((frame, len(points), n_cells))
+        self.row_values.extend(
             (
-                frame,
-                len(points),
-                n_cells,
                 abs(psi6.mean()) if n_cells else np.nan,
                 *fractions,
                 float(self.contact @ g),
@@ -791,7 +792,12 @@ class Measurement:
     def result(self, cells: pd.DataFrame | None = None) -> MovieResult:
         """The movie's measures once every frame is in; ``cells`` is the per-cell table if it was gathered (a
         streamed one was written as it came, and the result holds none)."""
-        frame_metrics = pd.DataFrame(self.rows, columns=list(FRAME_COLUMNS))
+        counts = (
+            np.frombuffer(self.row_counts, np.int64).reshape(-1, 3) if self.row_counts else np.zeros((0, 3), np.int64)
+        )
+        values = np.frombuffer(self.row_values, np.float64).reshape(-1, 6) if self.row_values else np.zeros((0, 6))
+        columns = [*counts.T, *values.T]
+        frame_metrics = pd.DataFrame(dict(zip(FRAME_COLUMNS, columns, strict=True)))
         g_mean = self.g_sum / self.g_frames if self.g_frames else np.full(len(self.edges) - 1, np.nan)
         gofr = pd.DataFrame({"r": 0.5 * (self.edges[1:] + self.edges[:-1]), "g": g_mean})
         density = self.zeta_counts / (self.cell_count * self.config.zeta_bin) if self.cell_count else self.zeta_counts

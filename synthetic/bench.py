@@ -19,7 +19,8 @@ every table smaller (:data:`QUICK` against :data:`FULL`). The stages:
   standard errors against the frames averaged;
 * **chain** — ``grainpipe run`` and the three stage commands as a user runs them, start-up included, on the
   camera's movies of 84 to 8400 frames, against the raw decode and the camera's 840 frames/s, with peak memory;
-* **memory** — peak memory of detect → link → metrics on movies of 1 000 to 100 000 frames rendered as they are read.
+* **memory** — peak memory of detect → link → metrics on movies of 1 000 to 100 000 frames rendered as they are read;
+* **hard** — the hard scenes (``configs/scenes/hard/``) through the default and every method, against the truth.
 
 trackpy and freud come with the ``bench`` extra. Each timing is the median of several interleaved repeats, so that
 load from other processes on a shared machine hits the anchor and the measurement alike.
@@ -47,14 +48,14 @@ import numpy as np
 import pandas as pd
 
 from pipeline import __version__
-from pipeline.config import build, defaults_folder, read_toml
-from pipeline.detect import DetectConfig, make_locator, plan_detection
+from pipeline.config import build, defaults_folder, read_toml, stage_settings
+from pipeline.detect import DetectConfig, detect_movie, make_locator, plan_detection
 from pipeline.errors import InputError
 from pipeline.link import LinkConfig, Linking, Tracker, frames_of, link_detections
 from pipeline.metrics import MetricsConfig, Window, measure, voronoi_cells
 from pipeline.parallel import default_workers, ordered_map
 from pipeline.particle_model import build_templates, draw_sphere
-from pipeline.readers import MappedMovie, Selection, open_movie
+from pipeline.readers import ArrayMovie, MappedMovie, Selection, open_movie
 from pipeline.store import atomic_file, write_stage
 from synthetic import long_movie
 from synthetic.movie import MovieWriter
@@ -1093,7 +1094,115 @@ def _chain_parts(repeats: int, movie: Path, diameter: float, frames: int) -> Tab
     )
 
 
-STAGES = ("simulate", "render", "detect", "link", "metrics", "chain", "memory")
+STAGES = ("simulate", "render", "detect", "link", "metrics", "chain", "memory", "hard")
+
+
+HARD_SCENES = (
+    "dense",
+    "lattice",
+    "edge",
+    "out_of_plane",
+    "dim",
+    "overexposed",
+    "full_exposure",
+    "all_effects",
+    "sixteen_bit",
+    "polydisperse",
+)
+"""The hard scenes of ``configs/scenes/hard/``, in the report's order."""
+HARD_METHODS = ("fast", "accurate")
+"""The methods each hard scene is also detected with, D given, for the best one's figure beside the default's."""
+CORE_MEASURES = ("psi6", "gamma_m", "gamma_cage", "g_contact", "frac_a", "frac_b", "frac_c", "bond_length")
+
+
+def hard_scene(name: str, frames: int) -> tuple[Scene, pd.DataFrame, list[np.ndarray]]:
+    """A hard scene's truth (with its CRLB) and frames, rendered in memory."""
+    scene = load_scene(SCENES / "hard" / f"{name}.toml", overrides=[*QUICK_RUN, f"run.frames={frames}"])
+    images: list[np.ndarray] = []
+    truth = render_movie(simulate(scene).truth, scene, images.append)
+    return scene, truth, images
+
+
+def hard_row(scene: Scene, truth: pd.DataFrame, images: list[np.ndarray], method: str | None) -> dict[str, Any]:
+    """One hard scene detected by the default (``method`` None: nothing given, as a user first runs it) or by a
+    method with D given: the figures against the truth, or the refusal; the default's run goes on through linking
+    and measuring, and says whether every table came out finite."""
+    given = {} if method is None else {"method": method, "diameter_px": scene.diameter_px}
+    row: dict[str, Any] = {"scene": scene.name, "run": "default" if method is None else f"{method}, D given"}
+    started = time.perf_counter()
+    try:
+        found = detect_movie(ArrayMovie(images, fps=scene.camera.fps), **given)
+    except InputError as error:
+        return {**row, "method": "refused", "refusal": str(error)}
+    elapsed = time.perf_counter() - started
+    shape = images[0].shape
+    result = figures(match(found.table, truth, scene.diameter_px, shape), scene.diameter_px, shape)
+    row |= {
+        "method": found.method,
+        "D (px)": found.diameter_px,
+        "recall": result["recall"],
+        "precision": result["precision"],
+        "σ/CRLB robust": max(
+            result.get("sigma_over_crlb_robust_x", np.nan), result.get("sigma_over_crlb_robust_y", np.nan)
+        ),
+        "σ/CRLB RMS": max(result.get("sigma_over_crlb_rms_x", np.nan), result.get("sigma_over_crlb_rms_y", np.nan)),
+        "ms per frame": 1e3 * elapsed / len(images),
+        "usable": bool(found.attrs.get("quality_usable", True)),
+    }
+    if method is None:
+        tracks = link_detections(found)
+        # The Lindemann ratios of a short movie: segments of half its frames, the cage lag a quarter.
+        lag = {"min_track_frames": max(2, len(images) // 2), "cage_lag_frames": max(1, len(images) // 4)}
+        config = build(MetricsConfig, {**stage_settings("metrics"), **lag}, source="metrics.toml")
+        measures = measure(tracks.table, found.diameter_px, shape[::-1], config).movie_metrics
+        tables = [found.table[["x", "y", "ep"]].to_numpy(), tracks.table[["x", "y"]].to_numpy()]
+        row["chain finite"] = bool(
+            all(np.isfinite(table).all() for table in tables)
+            and np.isfinite(measures[list(CORE_MEASURES)]).all(axis=None)
+        )
+    return row
+
+
+def bench_hard(frames: int) -> list[Table]:
+    """Each hard scene (``configs/scenes/hard/``) through the default as a user first runs it (nothing given) and
+    through every method with D given, against the truth and its CRLB; the default's detections on through linking
+    and measuring."""
+    rows = []
+    for name in HARD_SCENES:
+        scene, truth, images = hard_scene(name, frames)
+        rows.append(hard_row(scene, truth, images, None))
+        rows.extend(hard_row(scene, truth, images, method) for method in HARD_METHODS)
+    table = pd.DataFrame(rows)
+    best = []
+    for name, part in table.groupby("scene", sort=False):
+        fitted = part[part["method"] != "refused"].dropna(subset=["σ/CRLB RMS"])
+        good = fitted[fitted["recall"] >= 0.999]
+        pick = (good if len(good) else fitted).sort_values("σ/CRLB RMS").iloc[0] if len(fitted) else None
+        default = part.iloc[0]
+        best.append(
+            {
+                "scene": name,
+                "default": default["method"],
+                "default recall": default.get("recall", np.nan),
+                "default σ/CRLB RMS": default.get("σ/CRLB RMS", np.nan),
+                "best": pick["run"] if pick is not None else "none",
+                "best recall": pick["recall"] if pick is not None else np.nan,
+                "best σ/CRLB RMS": pick["σ/CRLB RMS"] if pick is not None else np.nan,
+            }
+        )
+    note = (
+        "σ/CRLB is the larger of the two axes', over the spheres at least D/2 inside the frame; 'default' is "
+        "grainpipe detect with nothing given (D estimated, the method decided from the first frame), the others "
+        "have D given. 'chain finite': the default's detections, tracks and the movie's measures hold no NaN or inf."
+    )
+    return [
+        Table("hard", f"The hard scenes, {frames} frames each: every run against the truth", table, note=note),
+        Table(
+            "hard_best",
+            "The hard scenes: the default against the best run (recall ≥ 99.9 % first, then the smallest σ/CRLB RMS)",
+            pd.DataFrame(best),
+        ),
+    ]
 
 
 def bench_memory(lengths: Sequence[int]) -> list[Table]:
@@ -1151,12 +1260,13 @@ class BenchSize:
     chain_lengths: tuple[int, ...]
     chain_repeats: int
     memory_lengths: tuple[int, ...]
+    hard_frames: int
 
 
 FULL = BenchSize(
-    3, 200, 84, 84, 840, 40, (0.50, 0.72, 0.80), 84, 84, 840, True, (84, 840, 8400), 3, (1_000, 10_000, 100_000)
+    3, 200, 84, 84, 840, 40, (0.50, 0.72, 0.80), 84, 84, 840, True, (84, 840, 8400), 3, (1_000, 10_000, 100_000), 40
 )
-QUICK = BenchSize(2, 50, 12, 20, 42, 6, (0.72,), 16, 24, 168, False, (840,), 1, (1_000, 4_000))
+QUICK = BenchSize(2, 50, 12, 20, 42, 6, (0.72,), 16, 24, 168, False, (840,), 1, (1_000, 4_000), 6)
 
 
 def stage_tables(stage: str, size: BenchSize, grainpipe: Sequence[str]) -> list[Table]:
@@ -1173,6 +1283,8 @@ def stage_tables(stage: str, size: BenchSize, grainpipe: Sequence[str]) -> list[
         return bench_metrics(size.repeats, size.measured_frames, size.error_frames, size.settled_errors)
     if stage == "memory":
         return bench_memory(size.memory_lengths)
+    if stage == "hard":
+        return bench_hard(size.hard_frames)
     return bench_chain(size.chain_repeats, size.chain_lengths, grainpipe)
 
 

@@ -57,7 +57,7 @@ def _add_bench_arguments(parser: argparse.ArgumentParser) -> None:
         "stages",
         nargs="*",
         metavar="STAGE",
-        help="stages to measure: simulate, render, detect, link, metrics, chain, memory (default: all)",
+        help="stages to measure: simulate, render, detect, link, metrics, chain, memory, hard (default: all)",
     )
     parser.add_argument(
         "-o", "--output", required=True, metavar="DIR", help="folder for REPORT.md, a CSV per table and the plots"

@@ -48,6 +48,10 @@ MORPHOLOGY_DIAMETERS = 1.25
 LEVEL_DEGREE = 3
 """Degree of the polynomial in x and y fitted to the opened frame: a gradient times a quadratic fall-off, as the
 illumination's (:data:`pipeline.detect.background.ILLUMINATION_DEGREE`)."""
+SIZES_DECIDE_RATIO = 1.5
+"""D estimated on the frame and on its inverse this far apart tells the spheres (the larger) from their gaps."""
+SIZES_DECIDE_MIN_SHARE = 0.5
+"""... where both polarities' disks are at least this bright (:func:`pipeline.detect.look.bright_share`)."""
 PLATE_UNEVEN = 0.1
 """A front-lit plate whose level's 1st–99th percentile range exceeds this fraction of the spheres' contrast, under
 spheres whose signals are even, is subtracted."""
@@ -154,7 +158,10 @@ def decide_polarity(frame: np.ndarray, config: DetectConfig) -> Polarity:
     """Whether the spheres of ``frame`` are darker than the plate: the fast method's disks in the frame and in its
     inverse (:func:`inverted`), each with D as given or estimated on that frame, and the bright share of each
     (:func:`pipeline.detect.look.bright_share`); the spheres are dark when the inverse's is the higher and the
-    middles of its disks are darker than the plate in the frame as it is (:func:`darker_than_plate`).
+    middles of its disks are darker than the plate in the frame as it is (:func:`darker_than_plate`). Where D is
+    estimated on both and both show disks (bright shares of at least :data:`SIZES_DECIDE_MIN_SHARE`) of sizes more
+    than :data:`SIZES_DECIDE_RATIO` apart, the larger are the spheres: the smaller are the gaps of a dense layer,
+    which in a layer of bright spheres moving out of the plane show as round as the spheres do.
 
     Raises
     ------
@@ -185,6 +192,12 @@ def decide_polarity(frame: np.ndarray, config: DetectConfig) -> Polarity:
     if problems:  # D is estimated on one polarity only: the other shows nothing like spheres
         dark = shares[1] > shares[0]
         return Polarity(dark, shares[0], shares[1], diameters[int(dark)])
+    if diameters[0] and diameters[1] and min(shares) >= SIZES_DECIDE_MIN_SHARE:
+        as_is, inverse = diameters[0][0], diameters[1][0]
+        if max(as_is, inverse) > SIZES_DECIDE_RATIO * min(as_is, inverse):
+            # Both polarities show disks: one the spheres, the other the gaps between them, which are far smaller.
+            dark = inverse > as_is
+            return Polarity(dark, shares[0], shares[1], diameters[int(dark)])
     dark = shares[1] > shares[0] and darker_than_plate(
         frame, inverse_table, diameters[1][0] if diameters[1] else config.diameter_px
     )

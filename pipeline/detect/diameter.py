@@ -57,10 +57,10 @@ def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: flo
     return float(best.x)
 
 
-DISK_MIN_SPACINGS = 0.8
+DISK_MIN_SPACINGS = 0.5
 """A bright-disk fit of at least this many spacings (:func:`spacing_px`) took the spheres themselves, not a feature
-inside them: near close packing, where neighbours touch all round, their mean image's outline merges with the
-neighbours' and lies too far out."""
+inside them (a specular highlight gives 0.13–0.16): near close packing, where neighbours touch all round, and where
+spheres overlap out of the plane, their mean image's outline merges with the neighbours' and lies too far out."""
 
 OUTLINE_DISAGREEMENT = 0.1
 """An outline D (:func:`estimate_outline_diameter`) further than this fraction from the

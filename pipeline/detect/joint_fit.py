@@ -278,18 +278,21 @@ class JointFitLocator(Locator):
         table = np.column_stack([xs, ys, mass, size, ecc, amps - plate, ep])
         return table[np.isfinite(table).all(axis=1)]
 
-    def misfit(self, frame: np.ndarray) -> float:
-        """Mean squared residual of the fitted model over the frame (digital numbers squared); inf without spheres."""
+    def misfit(self, frame: np.ndarray, valid: np.ndarray | None = None) -> float:
+        """Mean squared residual of the fitted model over the frame, or over its ``valid`` pixels (digital numbers
+        squared); inf without spheres."""
         fitted = self._fit_frame(frame)
         if fitted is None or not len(fitted[2]):
             return float("inf")
         image, plate, xs, ys, amps, _ = fitted
-        residual = image - self.model(image.shape, plate, xs, ys, amps)
-        return float(np.mean(residual.astype(np.float64) ** 2))
+        residual = (image - self.model(image.shape, plate, xs, ys, amps)).astype(np.float64)
+        if valid is not None:
+            residual = residual[valid]
+        return float(np.mean(residual**2)) if residual.size else float("inf")
 
 
-def quick_misfit(image: np.ndarray, config: DetectConfig, diameter_px: float) -> float:
-    """:meth:`JointFitLocator.misfit` of a float32 frame for spheres of ``diameter_px``, with coarser templates
-    (supersample 2) and at most 10 steps."""
+def quick_misfit(image: np.ndarray, config: DetectConfig, diameter_px: float, valid: np.ndarray | None = None) -> float:
+    """:meth:`JointFitLocator.misfit` of a float32 frame (over its ``valid`` pixels) for spheres of
+    ``diameter_px``, with coarser templates (supersample 2) and at most 10 steps."""
     trial = dataclasses.replace(config, diameter_px=diameter_px, supersample=2, iterations=min(config.iterations, 10))
-    return JointFitLocator(trial).misfit(image)
+    return JointFitLocator(trial).misfit(image, valid)

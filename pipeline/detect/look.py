@@ -48,25 +48,30 @@ def bright_share(frame: np.ndarray, table: np.ndarray, diameter_px: float) -> fl
     return float(np.mean(frame[inside] > 0.5 * (low + high)))
 
 
-def pixel_noise(frame: np.ndarray) -> float:
+def pixel_noise(frame: np.ndarray, valid: np.ndarray | None = None) -> float:
     """The frame's pixel noise σ (its levels' units), from the median absolute deviation of the differences of
-    neighbouring pixels along rows, σ² = (1.4826 MAD)² / 2 (the spheres' edges are too few to move it)."""
+    neighbouring pixels along rows, σ² = (1.4826 MAD)² / 2 (the spheres' edges are too few to move it); only pairs
+    of ``valid`` pixels where given (a saturated pixel shows no noise); NaN for none."""
     steps = np.diff(np.asarray(frame, dtype=np.float32), axis=1)
+    if valid is not None:
+        steps = steps[valid[:, 1:] & valid[:, :-1]]
+    if not steps.size:
+        return math.nan
     mad = float(np.median(np.abs(steps - np.median(steps))))
     return ROBUST_SIGMA * mad / math.sqrt(2.0)
 
 
-def unexplained_ratio(frame: np.ndarray, config: DetectConfig) -> float:
+def unexplained_ratio(frame: np.ndarray, config: DetectConfig, valid: np.ndarray | None = None) -> float:
     """The ideal-particle fit's mean squared residual over one frame
     (:meth:`pipeline.detect.joint_fit.JointFitLocator.misfit`, spheres of ``config.diameter_px``) over the frame's
-    pixel noise variance σ², σ from the median absolute deviation of the differences of neighbouring pixels along
-    rows (σ² = (1.4826 MAD)² / 2; the spheres' edges are too few to move it). About 1 where the model describes the
-    frame; NaN for a frame without noise to compare with."""
+    pixel noise variance σ² (:func:`pipeline.detect.look.pixel_noise`), over the ``valid`` pixels only where given
+    (saturated pixels, whose true level is unknown, left out). About 1 where the model describes the frame; NaN for a
+    frame without noise to compare with."""
     image = np.ascontiguousarray(frame, dtype=np.float32)
-    noise = pixel_noise(image) ** 2
+    noise = pixel_noise(image, valid) ** 2
     if not noise > 0:
         return float("nan")
-    return quick_misfit(image, config, config.diameter_px) / noise
+    return quick_misfit(image, config, config.diameter_px, valid) / noise
 
 
 def method_for_look(frame: np.ndarray | None, config: DetectConfig) -> tuple[str, float]:

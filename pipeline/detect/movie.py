@@ -24,10 +24,11 @@ from pipeline.detect.background import FlatFielded, estimate_illumination, estim
 from pipeline.detect.config import DetectConfig
 from pipeline.detect.diameter import estimated_diameter
 from pipeline.detect.edge_fit import FastLocator
+from pipeline.detect.frame_ops import saturation
 from pipeline.detect.locator import COLUMNS, Locator
 from pipeline.detect.look import look_note, method_for_look
 from pipeline.detect.methods import make_locator
-from pipeline.detect.quality import assess
+from pipeline.detect.quality import SATURATED_NOTE, assess, too_dim, too_saturated, unsaturated
 from pipeline.errors import InputError
 from pipeline.parallel import ordered_map
 from pipeline.readers import MappedMovie, MovieBroken, MovieReader, Selection, movie_of
@@ -174,6 +175,7 @@ def detect_movie(
     frames: tuple[int, int | None] | None = None,
     region: tuple[tuple[int, int], tuple[int, int]] | None = None,
     workers: int | None = None,
+    fps: float | None = None,
     **settings: Any,
 ) -> Detections:
     """Find and fit every sphere in every frame of a movie, deciding what ``grainpipe detect`` decides.
@@ -195,6 +197,9 @@ def detect_movie(
         The frames (start, stop) and the region ((x0, x1), (y0, y1)) in px to detect in; default all.
     workers
         Threads detecting frames (default one per core).
+    fps
+        The frame rate, where the movie does not record it (TIFF stacks, folders of images) or records it wrong;
+        linking takes its search range from it.
     **settings
         Single keys of the configuration, e.g. ``fit_size=True``.
 
@@ -218,7 +223,7 @@ def detect_movie(
     [[25.3, 24.6], [61.3, 24.6]]
     """
     plan = plan_detection(
-        movie, config, method=method, diameter_px=diameter_px, frames=frames, region=region, **settings
+        movie, config, method=method, diameter_px=diameter_px, frames=frames, region=region, fps=fps, **settings
     )
     with plan.movie:
         table = pd.concat(list(plan.chunks(workers)), ignore_index=True)
@@ -242,6 +247,7 @@ def plan_detection(
     region: tuple[tuple[int, int], tuple[int, int]] | None = None,
     source: str = "detect.toml",
     look_check: bool = True,
+    fps: float | None = None,
     **settings: Any,
 ) -> DetectionPlan:
     """Open the movie and decide what its frames are fitted with (module docstring); the arguments are those of
@@ -262,7 +268,11 @@ def plan_detection(
         data["method"] = method
     start, stop = frames or (0, None)
     columns, rows = region or (None, None)
+    if fps is not None and not (math.isfinite(fps) and fps > 0):
+        raise InputError("--fps", f"must be a positive number of frames per second, not {fps}")
     reader = movie_of(movie, Selection(start=start, stop=stop, rows=rows, columns=columns))
+    if fps is not None:
+        reader.attrs["fps"] = float(fps)
     try:
         return _decide(reader, data, method is not None, diameter_px, source, look_check)
     except BaseException:
@@ -283,6 +293,14 @@ def _decide(
     if reader.colour:
         notes.append(Note("colour", f"{reader.path} is in colour; frames are converted to grey"))
     as_read = reader.first_frame()
+    dim = too_dim(as_read)
+    if dim is not None:
+        if config.refuse_unusable:
+            raise InputError(reader.path, f"frame {start}: {dim}")
+        notes.append(Note("quality", f"frame {start}: {dim}"))
+    clipped = too_saturated(as_read) if config.diameter_px == 0 else None
+    if clipped is not None:
+        raise InputError(reader.path, f"frame {start}: {clipped}")
     appearance, estimate = _appearance(reader, config, as_read, notes)
     if appearance.changes_frames:
         reader = MappedMovie(reader, appearance.prepare)
@@ -314,7 +332,17 @@ def _decide(
             )
         )
     locator, light = _flat_fielded(reader, config, first, notes)
-    quality = assess(first, locator.locate_array(first), config, judge_model=not method_given)
+    valid = unsaturated(as_read)
+    quality = assess(first, locator.locate_array(first), config, judge_model=not method_given, valid=valid)
+    if quality.saturated > SATURATED_NOTE:
+        notes.append(
+            Note(
+                "saturation",
+                f"{quality.saturated:.0%} of frame {start}'s pixels are saturated (at {saturation(as_read.dtype):g}); "
+                "positions come from the spheres' unclipped edges, several times less precise than an exposure "
+                "that clips none would give (shorten the exposure or lower the gain)",
+            )
+        )
     if not quality.usable:
         seen = " and ".join(quality.problems)
         if config.refuse_unusable:

@@ -16,9 +16,10 @@ method sees it, is judged on four figures:
   :data:`MIN_CONTRAST` (the paper's camera gives several hundred; maxima of pure noise taken for spheres of a few
   px give about 4);
 * ``unexplained``: :func:`pipeline.detect.look.unexplained_ratio` for the fast and accurate methods, at most
-  :data:`MAX_UNEXPLAINED` (1.0 for rendered bright disks, 4.7 back-lit, 5.8 moving out of the focal plane; a
-  specular sphere fitted as a disk gives about 60, the dust and bubble outlines of a real back-lit bubble movie
-  120); NaN for the other methods, which fit no model of the whole sphere.
+  :data:`MAX_UNEXPLAINED` (1.0 for rendered bright disks, 4.7 back-lit, 5.8 moving out of the focal plane, 57 with
+  every optical effect at once — blur, depth, uneven light and a textured plate; a specular sphere fitted as a disk
+  gives about 60, the dust and bubble outlines of a real back-lit bubble movie 120); NaN for the other methods,
+  which fit no model of the whole sphere.
 """
 
 from __future__ import annotations
@@ -27,16 +28,25 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 
 from pipeline.detect.config import DetectConfig
-from pipeline.detect.frame_ops import disc_mean
+from pipeline.detect.frame_ops import disc_mean, levels, saturation
 from pipeline.detect.look import pixel_noise, unexplained_ratio
 
+MIN_LIGHT_CONTRAST = 4.0
+"""Spheres must stand this many times the pixel noise out of the plate (:func:`light_contrast`) for the candidates
+and fits to find every one: below it, noise moves the thresholded outlines by pixels and splits or joins spheres."""
+SATURATED_NOTE = 0.01
+"""A first frame with more than this share of its pixels saturated is said to be (a note, and ``quality_saturated``)."""
+MAX_SATURATED_ESTIMATE = 0.2
+"""Above this share of saturated pixels the spheres' images are clipped flat and their gaps closed: D is not
+estimated from such a frame (the outline the estimates read is the clip's), it must be given."""
 MIN_SPHERES_INSIDE = 10
 MIN_CONTRAST = 10.0
 MAX_COVERAGE = 1.0
-MAX_UNEXPLAINED = 50.0
+MAX_UNEXPLAINED = 90.0
 
 
 @dataclass(frozen=True)
@@ -47,6 +57,7 @@ class Quality:
     coverage: float
     contrast: float
     unexplained: float
+    saturated: float
     problems: tuple[str, ...]
 
     @property
@@ -61,27 +72,87 @@ class Quality:
             "quality_coverage": self.coverage,
             "quality_contrast": self.contrast,
             "quality_unexplained": self.unexplained,
+            "quality_saturated": self.saturated,
             "quality_problems": "; ".join(self.problems),
         }
 
 
-def assess(frame: np.ndarray, table: np.ndarray, config: DetectConfig, judge_model: bool = True) -> Quality:
+def unsaturated(frame: np.ndarray) -> np.ndarray | None:
+    """The pixels of a frame as read that are below the sensor's saturation (the integer type's maximum); None for
+    floating-point frames, which do not saturate."""
+    top = saturation(frame.dtype)
+    return np.asarray(frame) < top if math.isfinite(top) else None
+
+
+def light_contrast(frame: np.ndarray) -> float:
+    """How far the spheres stand out of the plate, in units of the pixel noise: the 99.5th minus the 5th percentile
+    of the frame averaged over 5 × 5 pixels (:func:`pipeline.detect.frame_ops.levels`; averaging keeps the noise from
+    widening the range), over the pixel noise σ (:func:`pipeline.detect.look.pixel_noise`, saturated pixels left
+    out). The paper's camera gives about 35, a back-lit plate 40; inf without noise."""
+    image = np.asarray(frame, dtype=np.float32)
+    low, high = levels(cv2.blur(image, (5, 5)))
+    noise = pixel_noise(image, unsaturated(frame))
+    return float((high - low) / noise) if noise > 0 else math.inf
+
+
+def too_dim(frame: np.ndarray) -> str | None:
+    """What is wrong with a first frame (as read) whose spheres stand too little out of the noise to be found, in
+    words; None when they stand out enough (:data:`MIN_LIGHT_CONTRAST`), and for a frame with more than
+    :data:`SATURATED_NOTE` of its pixels saturated (light enough; its unclipped pixels are mostly edges, whose steps
+    would be taken for noise)."""
+    valid = unsaturated(frame)
+    if valid is not None and 1.0 - np.mean(valid) > SATURATED_NOTE:
+        return None
+    contrast = light_contrast(frame)
+    if contrast >= MIN_LIGHT_CONTRAST:
+        return None
+    image = np.asarray(frame, dtype=np.float32)
+    low, high = levels(cv2.blur(image, (5, 5)))
+    return (
+        f"the spheres stand {high - low:.3g} out of the plate over {pixel_noise(image, unsaturated(frame)):.3g} of "
+        f"pixel noise ({contrast:.1f} times it; at least {MIN_LIGHT_CONTRAST:g} are needed to find every sphere): "
+        "expose longer, open the aperture or raise the light"
+    )
+
+
+def too_saturated(frame: np.ndarray) -> str | None:
+    """What stops D from being estimated on a first frame (as read) of which more than
+    :data:`MAX_SATURATED_ESTIMATE` is saturated, in words; None otherwise."""
+    valid = unsaturated(frame)
+    share = 0.0 if valid is None else float(1.0 - np.mean(valid))
+    if share <= MAX_SATURATED_ESTIMATE:
+        return None
+    return (
+        f"{share:.0%} of the pixels are saturated (at {saturation(frame.dtype):g}): the spheres are clipped flat and "
+        "their gaps closed, so D cannot be told from them; give --diameter-px D (the fast method then fits each "
+        "sphere's unclipped edge), or shorten the exposure or lower the gain"
+    )
+
+
+def assess(
+    frame: np.ndarray,
+    table: np.ndarray,
+    config: DetectConfig,
+    judge_model: bool = True,
+    valid: np.ndarray | None = None,
+) -> Quality:
     """The quality of the detections ``table`` (rows of :data:`pipeline.detect.locator.COLUMNS`) of ``frame``, the
-    first frame as the method sees it, for D and the method of ``config``. Without ``judge_model`` (a method the
-    user named, kept whatever the spheres look like) the light left unexplained is recorded but not held against
-    the movie."""
+    first frame as the method sees it, for D and the method of ``config``; ``valid`` marks the pixels below
+    saturation (:func:`unsaturated` of the frame as read), the only ones whose noise and misfit are judged. Without
+    ``judge_model`` (a method the user named, kept whatever the spheres look like) the light left unexplained is
+    recorded but not held against the movie."""
     height, width = frame.shape
     diameter = config.diameter_px
     x, y = table[:, 0], table[:, 1]
     radius = 0.5 * diameter
     whole = (x >= radius) & (x <= width - 1 - radius) & (y >= radius) & (y <= height - 1 - radius)
     inside = int(np.sum(whole))
-    contrast = _contrast(np.asarray(frame, dtype=np.float64), x[whole], y[whole], 0.5 * radius)
+    contrast = _contrast(np.asarray(frame, dtype=np.float64), x[whole], y[whole], 0.5 * radius, valid)
     room = (width - diameter) * (height - diameter)
     coverage = inside * math.pi * diameter**2 / 4.0 / room if room > 0 else math.inf
-    unexplained = (
-        unexplained_ratio(frame, config) if config.method in ("fast", "accurate") and not config.fit_size else math.nan
-    )
+    fits_model = config.method in ("fast", "accurate") and not config.fit_size
+    unexplained = unexplained_ratio(frame, config, valid) if fits_model else math.nan
+    saturated = 0.0 if valid is None else float(1.0 - np.mean(valid))
     problems = []
     if inside < MIN_SPHERES_INSIDE:
         problems.append(
@@ -95,15 +166,18 @@ def assess(frame: np.ndarray, table: np.ndarray, config: DetectConfig, judge_mod
     if coverage > MAX_COVERAGE:
         problems.append(f"the spheres found would cover {coverage:.1f} times the frame")
     if judge_model and unexplained > MAX_UNEXPLAINED:
-        problems.append(f"the ideal-particle model leaves {unexplained:.0f} times the pixel noise unexplained (1-2)")
-    return Quality(inside, float(coverage), float(contrast), float(unexplained), tuple(problems))
+        problems.append(
+            f"the ideal-particle model leaves {unexplained:.0f} times the pixel noise unexplained (1-2 for bright "
+            "disks in the focal plane; for spheres moving out of it try --method accurate or --set fit_size=true)"
+        )
+    return Quality(inside, float(coverage), float(contrast), float(unexplained), saturated, tuple(problems))
 
 
-def _contrast(image: np.ndarray, xs: np.ndarray, ys: np.ndarray, reach: float) -> float:
+def _contrast(image: np.ndarray, xs: np.ndarray, ys: np.ndarray, reach: float, valid: np.ndarray | None) -> float:
     """The median (mean within ``reach`` − plate) √n / σ over the centres given (module docstring); NaN for none."""
     if not len(xs):
         return math.nan
-    noise = pixel_noise(image)
+    noise = pixel_noise(image, valid)
     plate = float(np.percentile(image, 5))
     pixels = max(1, int(np.sum(np.hypot(*np.mgrid[-reach : reach + 1, -reach : reach + 1]) <= reach)))
     middles = np.array([disc_mean(image, x, y, reach) for x, y in zip(xs, ys, strict=True)])

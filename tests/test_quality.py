@@ -90,3 +90,48 @@ def test_quality_counts_spheres_inside_and_judges_the_model_only_when_asked():
     # Light the model cannot explain (a second, unmodelled blob) is held against the default, not a named method.
     blotched = frame + 300 * np.exp(-((xx - 80) ** 2 + (yy - 60) ** 2) / 800.0).astype(np.float32)
     assert assess(blotched, table, _config(), judge_model=False).usable
+
+
+def _lattice_frame(peak: float, plate: float, noise: float, seed: int = 0) -> np.ndarray:
+    """A 256 × 256 uint8 frame of bright disks (D = 20 px) on a triangular lattice, Gaussian pixel noise, clipped."""
+    yy, xx = np.mgrid[0:256, 0:256]
+    image = np.full((256, 256), plate, float)
+    for row in range(12):
+        for column in range(12):
+            x, y = 22.0 * column + 11.0 * (row % 2) + 12.0, 19.05 * row + 12.0
+            image += (peak - plate) / (1 + np.exp(2 * (np.hypot(xx - x, yy - y) - 10) / 1.5))
+    image += np.random.default_rng(seed).normal(0.0, noise, image.shape)
+    return np.clip(np.rint(image), 0, 255).astype(np.uint8)
+
+
+def test_a_dim_frame_is_told_by_its_contrast_over_the_noise_and_a_bright_one_is_not():
+    from pipeline.detect.quality import light_contrast, too_dim
+
+    assert light_contrast(_lattice_frame(200.0, 40.0, 4.0)) > 20
+    assert too_dim(_lattice_frame(200.0, 40.0, 4.0)) is None
+    dim = _lattice_frame(6.0, 4.0, 1.0)
+    assert light_contrast(dim) < 4 and "times it; at least 4 are needed" in too_dim(dim)
+
+
+def test_a_frame_saturated_flat_is_told_and_its_clipped_pixels_are_left_out_of_the_noise():
+    from pipeline.detect.look import pixel_noise
+    from pipeline.detect.quality import too_dim, too_saturated, unsaturated
+
+    clipped = _lattice_frame(600.0, 40.0, 3.0)
+    valid = unsaturated(clipped)
+    assert 0.2 < 1 - valid.mean() < 0.9
+    assert "pixels are saturated (at 255)" in too_saturated(clipped) and too_dim(clipped) is None
+    assert pixel_noise(clipped) < 0.5 < pixel_noise(clipped, valid)  # the clipped plateaus show no noise
+    assert too_saturated(_lattice_frame(200.0, 40.0, 4.0)) is None
+    assert unsaturated(clipped.astype(np.float32)) is None
+
+
+def test_a_tiff_stack_runs_with_the_frame_rate_given(tmp_path, capsys):
+    frames = np.stack([_lattice_frame(200.0, 40.0, 4.0, seed) for seed in range(3)])
+    tifffile.imwrite(tmp_path / "movie.tif", frames, photometric="minisblack")
+    run = ["run", str(tmp_path / "movie.tif"), "-o", str(tmp_path / "run.h5"), "--diameter-px", "20", "--quiet"]
+    assert main(run) == 2
+    assert "give --search-range PX, or --diameter-px and --fps" in capsys.readouterr().err
+    assert main([*run, "--fps", "840", "--set", "metrics.min_track_frames=2"]) == 0
+    stored = open_run(tmp_path / "run.h5")
+    assert stored.attrs["fps"] == 840.0 and stored.table("tracks").particle.nunique() == len(stored.table("tracks")) / 3

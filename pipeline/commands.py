@@ -296,6 +296,10 @@ def _metrics_input(args: argparse.Namespace) -> tuple[Iterable, dict, str]:
             raise InputError(source, "is a table; give the run file to write with -o OUT.h5")
         table = read_table(source)
         _check_columns(source, [column for column in needed if column not in table])
+        for column in ("frame", "particle"):
+            values = table[column]
+            if not np.issubdtype(values.dtype, np.number) or values.isna().any() or np.any(np.mod(values, 1) != 0):
+                raise InputError(source, f"column {column} must hold whole numbers in every row")
         table = table.sort_values("frame", kind="stable")
         bounds = np.flatnonzero(np.diff(table.frame.to_numpy())) + 1
         columns = {name: table[name].to_numpy() for name in needed}

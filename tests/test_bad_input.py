@@ -54,6 +54,7 @@ def _corpus(folder: Path) -> dict[str, Path]:
     write("text.tif", b"not a TIFF")
     write("text.cine", b"not a cine file")
     write("text.h5", b"not HDF5")
+    write("nan_frame.csv", b"frame,particle,x,y\n0,1,10,10\n,2,20,20\n")
     write("bad.toml", b"x = [\n")
     write("unknown.toml", b"nope = 1\n")
     write("typed.toml", b'threshold = "half"\n')
@@ -102,6 +103,10 @@ CASES = [
     (["link", "{newer.h5}"], ["newer.h5", "newer than this grainpipe's"]),
     (["metrics", "{truth.h5}"], ["truth.h5", "has no tracks to measure"]),
     (["metrics", "{newer.h5}", "--source", "truth"], ["newer.h5", "newer than this grainpipe's"]),
+    (
+        ["metrics", "{nan_frame.csv}", "-o", "{out}", "--diameter-px", "5", "--window-px", "100", "100"],
+        ["nan_frame.csv", "column frame must hold whole numbers"],
+    ),
     (["curve", "{truth.h5}", "-o", "{out}"], ["truth.h5", "has no measures"]),
     (["info", "{text.h5}"], ["text.h5", "is not an HDF5 run file"]),
     (["info", "{newer.h5}"], ["newer.h5", "newer than this grainpipe's"]),

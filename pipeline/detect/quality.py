@@ -88,7 +88,8 @@ def light_contrast(frame: np.ndarray) -> float:
     """How far the spheres stand out of the plate, in units of the pixel noise: the 99.5th minus the 5th percentile
     of the frame averaged over 5 × 5 pixels (:func:`pipeline.detect.frame_ops.levels`; averaging keeps the noise from
     widening the range), over the pixel noise σ (:func:`pipeline.detect.look.pixel_noise`, saturated pixels left
-    out). The paper's camera gives about 35, a back-lit plate 40; inf without noise."""
+    out). The paper's camera gives 25, back-lit 68, with four times its noise 6.9, the dim camera of
+    ``configs/scenes/hard/dim.toml`` 2.1; inf without noise."""
     image = np.asarray(frame, dtype=np.float32)
     low, high = levels(cv2.blur(image, (5, 5)))
     noise = pixel_noise(image, unsaturated(frame))

@@ -7,7 +7,7 @@ Layout (h5py, no PyTables)::
     /truth            table (synthetic runs only)
     /detections       table, and images/first_frame: the first frame detected (the region only), as read
     /tracks           table
-    /metrics/<name>   tables frame_metrics, movie_metrics, gofr, zeta_hist
+    /metrics/<name>   tables frame_metrics, movie_metrics, gofr, zeta_hist, cells
 
 Stages come in the fixed order of :data:`STAGES`. Writing a stage replaces its group and every later stage's group
 (their results no longer follow from what is in the file) and drops the later stages' ``config_*`` attributes.

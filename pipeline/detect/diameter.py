@@ -87,7 +87,7 @@ def estimated_diameter(frame: np.ndarray, config: DetectConfig) -> tuple[float, 
             return outline, f"the outline of the spheres' mean image; the bright-disk fit gave {disk:.2f} px"
         return (
             disk,
-            f"the bright-disk fit, as wide as the spheres' spacing ({spacing:.1f} px; the outline gave {outline:.2f})",
+            f"the bright-disk fit (the spheres lie {spacing:.1f} px apart, too close for an outline of {outline:.1f})",
         )
     return disk, "the bright-disk fit"
 

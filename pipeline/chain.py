@@ -273,22 +273,13 @@ def run_into(
         detect_into(plan, target, plan.chunks(workers), fingerprint)
     if plan.broken:
         raise InputError(plan.broken.source, plan.broken.problem)
-    known = open_run(target).attrs
+    detected = open_run(target)
+    frames_found = detected.frames("detections", ["x", "y"])
     link_into(
-        target,
-        open_run(target).frames("detections", ["x", "y"]),
-        known.get("diameter_px"),
-        known.get("fps"),
-        settings["link"],
-        target,
+        target, frames_found, detected.attrs.get("diameter_px"), detected.attrs.get("fps"), settings["link"], target
     )
-    known = open_run(target).attrs
+    linked = open_run(target)
     metrics_config = build(MetricsConfig, settings["metrics"], source="metrics.toml")
-    return measure_into(
-        target,
-        open_run(target).frames("tracks", ["particle", "x", "y"]),
-        known["diameter_px"],
-        tuple(known["frame_px"]),
-        metrics_config,
-        phi=phi,
-    )
+    tracked = linked.frames("tracks", ["particle", "x", "y"])
+    diameter, size = linked.attrs["diameter_px"], tuple(linked.attrs["frame_px"])
+    return measure_into(target, tracked, diameter, size, metrics_config, phi=phi)

@@ -865,9 +865,6 @@ def measure(
     measurement = Measurement(diameter_px, window_px, config, phi)
     x = table.x.to_numpy(np.float64)
     y = table.y.to_numpy(np.float64)
-    finite = np.isfinite(x) & np.isfinite(y)
-    if not finite.all():
-        raise ValueError(f"frame {int(table.frame.iloc[np.flatnonzero(~finite)[0]])} has a NaN or infinite position")
     frame = table.frame.to_numpy()
     particle = table.particle.to_numpy() if "particle" in table else None
     order = np.argsort(frame, kind="stable")

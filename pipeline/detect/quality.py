@@ -84,16 +84,21 @@ def unsaturated(frame: np.ndarray) -> np.ndarray | None:
     return np.asarray(frame) < top if math.isfinite(top) else None
 
 
-def light_contrast(frame: np.ndarray) -> float:
-    """How far the spheres stand out of the plate, in units of the pixel noise: the 99.5th minus the 5th percentile
-    of the frame averaged over 5 × 5 pixels (:func:`pipeline.detect.frame_ops.levels`; averaging keeps the noise from
-    widening the range), over the pixel noise σ (:func:`pipeline.detect.look.pixel_noise`, saturated pixels left
-    out). The paper's camera gives 25, back-lit 68, with four times its noise 6.9, the dim camera of
-    ``configs/scenes/hard/dim.toml`` 2.1; inf without noise."""
+def _light_and_noise(frame: np.ndarray) -> tuple[float, float]:
+    """The 99.5th minus the 5th percentile of the frame averaged over 5 × 5 pixels
+    (:func:`pipeline.detect.frame_ops.levels`; averaging keeps the noise from widening the range), and the pixel
+    noise σ (:func:`pipeline.detect.look.pixel_noise`, saturated pixels left out)."""
     image = np.asarray(frame, dtype=np.float32)
     low, high = levels(cv2.blur(image, (5, 5)))
-    noise = pixel_noise(image, unsaturated(frame))
-    return float((high - low) / noise) if noise > 0 else math.inf
+    return float(high - low), pixel_noise(image, unsaturated(frame))
+
+
+def light_contrast(frame: np.ndarray) -> float:
+    """How far the spheres stand out of the plate, in units of the pixel noise (:func:`_light_and_noise`). The
+    paper's camera gives 25, back-lit 68, with four times its noise 6.9, the dim camera of
+    ``configs/scenes/hard/dim.toml`` 2.1; inf without noise."""
+    light, noise = _light_and_noise(frame)
+    return light / noise if noise > 0 else math.inf
 
 
 def too_dim(frame: np.ndarray) -> str | None:
@@ -104,15 +109,14 @@ def too_dim(frame: np.ndarray) -> str | None:
     valid = unsaturated(frame)
     if valid is not None and 1.0 - np.mean(valid) > SATURATED_NOTE:
         return None
-    contrast = light_contrast(frame)
+    light, noise = _light_and_noise(frame)
+    contrast = light / noise if noise > 0 else math.inf
     if contrast >= MIN_LIGHT_CONTRAST:
         return None
-    image = np.asarray(frame, dtype=np.float32)
-    low, high = levels(cv2.blur(image, (5, 5)))
     return (
-        f"the spheres stand {high - low:.3g} out of the plate over {pixel_noise(image, unsaturated(frame)):.3g} of "
-        f"pixel noise ({contrast:.1f} times it; at least {MIN_LIGHT_CONTRAST:g} are needed to find every sphere): "
-        "expose longer, open the aperture or raise the light"
+        f"the spheres stand {light:.3g} out of the plate over {noise:.3g} of pixel noise ({contrast:.1f} times it; "
+        f"at least {MIN_LIGHT_CONTRAST:g} are needed to find every sphere): expose longer, open the aperture or raise "
+        "the light"
     )
 
 

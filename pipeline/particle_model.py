@@ -25,6 +25,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from pipeline.compiled import FASTMATH
+
 PHASES = 8
 """Sub-pixel phases per pixel and axis at which templates are integrated."""
 TAIL = 1e-5
@@ -147,7 +149,7 @@ def build_templates(look: Look, supersample: int, phases: int = PHASES, centre: 
     return Templates(look=look, phases=phases, centre=centre, **arrays)
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True, inline="always")
+@numba.njit(nogil=True, cache=True, fastmath=FASTMATH, inline="always")
 def phase_of(x, phases):  # pragma: no cover - compiled
     """Integer pixel, template phase index and bilinear weight of one coordinate."""
     pixel = math.floor(x)
@@ -156,7 +158,7 @@ def phase_of(x, phases):  # pragma: no cover - compiled
     return pixel, index, u - index
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True, inline="always")
+@numba.njit(nogil=True, cache=True, fastmath=FASTMATH, inline="always")
 def lerp(table, k, b, a, row, col, w00, w01, w10, w11):  # pragma: no cover - compiled
     return (
         w00 * table[k, b, a, row, col]
@@ -166,7 +168,7 @@ def lerp(table, k, b, a, row, col, w00, w01, w10, w11):  # pragma: no cover - co
     )
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True, inline="always")
+@numba.njit(nogil=True, cache=True, fastmath=FASTMATH, inline="always")
 def phase_weights(x, y, phases):  # pragma: no cover - compiled
     """Pixel, phase indices and the four bilinear weights (float32) of a centre (x, y)."""
     ix, a, tx = phase_of(x, phases)
@@ -179,7 +181,7 @@ def phase_weights(x, y, phases):  # pragma: no cover - compiled
     return ix, iy, a, b, w00, w01, w10, w11
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True, error_model="numpy")
+@numba.njit(nogil=True, cache=True, fastmath=FASTMATH, error_model="numpy")
 def _composite_opaque(out, xs, ys, amps, kinds, alpha, phases, centre, spans):  # pragma: no cover - compiled
     """out ← out (1 − α) + A α for each sphere in turn (the disk look: f = α)."""
     height, width = out.shape
@@ -202,7 +204,7 @@ def _composite_opaque(out, xs, ys, amps, kinds, alpha, phases, centre, spans):  
                 line[col] = line[col] * (one - cover) + amp * cover
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True, error_model="numpy")
+@numba.njit(nogil=True, cache=True, fastmath=FASTMATH, error_model="numpy")
 def _composite_painted(out, xs, ys, amps, kinds, f, alpha, opaque, phases, centre, spans):  # pragma: no cover
     """out ← out (1 − α) + A f for each sphere in turn (α = 0 when not ``opaque``)."""
     height, width = out.shape

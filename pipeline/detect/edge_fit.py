@@ -59,6 +59,7 @@ import cv2
 import numba
 import numpy as np
 
+from pipeline.compiled import FASTMATH
 from pipeline.detect.config import DetectConfig
 from pipeline.detect.edge_model import (
     FIT_HALF_WIDTH_PX,
@@ -128,7 +129,7 @@ for D = 40.65 px, every third for 14 px): it need only bring the centre, peak an
 steps, which set the accuracy (the bench report's fast-method rows show what each choice costs)."""
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True)
+@numba.njit(nogil=True, cache=True, fastmath=FASTMATH)
 def _crossing(image, start, line, step, half, reach, along_rows):  # pragma: no cover - compiled
     """Where the profile along a row (``along_rows``) or column falls below ``half``, walking from ``start`` in
     direction ``step``; NOT_FOUND if it leaves the frame, starts below, or does not fall within ``reach`` pixels."""
@@ -148,7 +149,7 @@ def _crossing(image, start, line, step, half, reach, along_rows):  # pragma: no 
     return NOT_FOUND
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True)
+@numba.njit(nogil=True, cache=True, fastmath=FASTMATH)
 def chord_starts(image, xs, ys, half, radius, rounds):  # pragma: no cover - compiled
     """Move each (x, y) to the centre given by the half-level crossings along rows and columns near it, for up to
     ``rounds`` rounds. A round in which every chord had both its crossings, a chord's length apart, ends it: their
@@ -273,7 +274,7 @@ def _solve(m, v, lower, x, column):  # pragma: no cover - compiled
     return True, inverse_xx, inverse_yy
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True)
+@numba.njit(nogil=True, cache=True, fastmath=FASTMATH)
 def _normal_equations(
     dx,
     dy,
@@ -296,8 +297,8 @@ def _normal_equations(
     # pragma: no cover - compiled
     """Fill ``sums`` with the normal equations of one sphere's annulus pixels (the first ``pixels`` of the buffers)
     for its (x, y, A, B, q): JᵀJ's upper triangle row by row, then Jᵀr, then Σr²; the terms of q only ``with_size``
-    (left at 0 otherwise: in the plane, 21 sums a pixel take a third longer than 15). One flat loop, so that it
-    compiles to vector code.
+    (left at 0 otherwise: in the plane, 21 sums a pixel take a third longer than 15). One flat loop, its sums in the
+    order of the pixels (:data:`pipeline.compiled.FASTMATH`).
 
     The model is the composite μ = E + T_a [A α + (B P + E_b)(1 − α)] (:func:`gather`): α the sphere's opacity, T_a
     and E the transmittance and light of the neighbours in front of it (``cover``, ``glow``), P the plate's relative

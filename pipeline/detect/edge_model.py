@@ -9,6 +9,7 @@ import math
 import numba
 import numpy as np
 
+from pipeline.compiled import FASTMATH
 from pipeline.detect.frame_ops import TABLE_STEP_PX2, TRANSMITTANCE_REACH_PX
 
 FIT_HALF_WIDTH_PX = 2.0
@@ -44,7 +45,7 @@ def opacity_tables(radius_px: float, edge_width_px: float) -> tuple[np.ndarray, 
     return transparency, slope / r
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True)
+@numba.njit(nogil=True, cache=True, fastmath=FASTMATH)
 def _shade(dx, dy, through, light, first, last, x_offset, y_offset, size, amp, transparency, scale, end):
     # pragma: no cover - compiled
     """Composite a neighbour over buffer pixels ``first`` … ``last`` − 1: ``light`` ← A_n α_n + (1 − α_n) ``light``
@@ -60,7 +61,7 @@ def _shade(dx, dy, through, light, first, last, x_offset, y_offset, size, amp, t
         light[j] = amp * (1.0 - t) + t * light[j]
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True)
+@numba.njit(nogil=True, cache=True, fastmath=FASTMATH)
 def _lens_rows(x_offset, y_offset, here, there):  # pragma: no cover - compiled
     """The y range (relative to this centre) of the intersection of the disc of radius ``here`` about this centre with
     the disc of radius ``there`` about a neighbour at (``x_offset``, ``y_offset``); top > bottom if they miss.

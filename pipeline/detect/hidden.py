@@ -9,6 +9,7 @@ import math
 import numba
 import numpy as np
 
+from pipeline.compiled import FASTMATH
 from pipeline.detect.edge_model import FIT_HALF_WIDTH_PX, annulus_buffers, bottom_first, gather
 from pipeline.detect.frame_ops import NOT_FOUND, TABLE_STEP_PX2, TRANSMITTANCE_REACH_PX, neighbours
 
@@ -41,7 +42,7 @@ HIDDEN_APART_RADII = 1.2
 """Two starts for hidden spheres at least 0.6 D (1.2 R) apart, the closest separation of candidates."""
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True)
+@numba.njit(nogil=True, cache=True, fastmath=FASTMATH)
 def border_caps(image, xs, ys, half, radius):  # pragma: no cover - compiled
     """Centres of spheres beyond the frame's edge whose caps show on it and that no (x, y) accounts for.
 

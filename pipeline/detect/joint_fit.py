@@ -29,6 +29,7 @@ import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pipeline.compiled import FASTMATH
 from pipeline.detect.config import DetectConfig
 from pipeline.detect.frame_ops import drop_duplicates, levels, moments, peaks
 from pipeline.detect.locator import DETECTION_COLUMNS, Locator
@@ -40,7 +41,7 @@ on the plate would (:meth:`JointFitLocator.missing`): a cap whose centre lies 0.
 about that much. Caps left out pull their neighbours' fits and so bias the estimate of D low."""
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True)
+@numba.njit(nogil=True, cache=True, fastmath=FASTMATH)
 def _gauss_newton(residual, plate, xs, ys, amps, dadx, dady, alpha, phases, centre, spans):  # pragma: no cover
     """One Gauss–Newton step (Δx, Δy, ΔA) per sphere on the shared residual, and the fit's variances of x and y.
 

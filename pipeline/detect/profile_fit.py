@@ -36,6 +36,7 @@ import cv2
 import numba
 import numpy as np
 
+from pipeline.compiled import FASTMATH
 from pipeline.detect.config import DetectConfig
 from pipeline.detect.frame_ops import (
     levels,
@@ -127,7 +128,7 @@ def radial_sums(image, xs, ys, measured, reach, guard, starts, near, bin_px, bin
     return total, distance, count
 
 
-@numba.njit(nogil=True, cache=True, fastmath=True)
+@numba.njit(nogil=True, cache=True, fastmath=FASTMATH)
 def fit_profiles(image, xs, ys, table, slope, region, steps, plate, cover, starts, near):  # pragma: no cover
     """Fit every sphere's centre (moved in place in ``xs``, ``ys``), gain and offset on its disk of radius
     ``region`` (module docstring); returns (ep, mass), NaN centres and ep where a fit fails, the mass

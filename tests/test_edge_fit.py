@@ -82,6 +82,35 @@ def test_saturated_pixels_are_left_out_of_the_fit():
             assert abs(table.x[0] - 200.3) < 1e-3 and abs(table.y[0] - y) < 1e-3, (stride, y, table)
 
 
+@pytest.mark.parametrize(
+    "depth_radii",
+    [
+        pytest.param(
+            0.3,
+            marks=pytest.mark.xfail(
+                strict=True, reason="a cap less than R/2 deep whose chords fail is fitted pixels off (border_caps)"
+            ),
+        ),
+        0.6,
+        0.9,
+    ],
+)
+def test_a_cap_beyond_the_edge_touching_a_sphere_inside_is_fitted_and_spares_it(depth_radii):
+    # The cap's centre lies depth · R beyond the top edge, the sphere inside touches it from below: along the columns
+    # between them the light never falls to half, so the chords cannot place the cap, and the sphere inside lies
+    # near the mirror image of the cap's centre, where it took the cap's run along the edge for its own chord. A cap
+    # left out, or fitted pixels off, biased the sphere inside by 0.1 px (15 × its CRLB).
+    d = small_scene().diameter_px
+    xs = np.array([200.3, 200.3, 200.3 + 1.02 * d])
+    ys = np.array([-depth_radii * d / 2, -depth_radii * d / 2 + d, 80.6])
+    image = _render(_pairs(xs, ys))
+    table = make_locator(config(method="fast", diameter_px=d)).locate(image)
+    found = table[["x", "y"]].to_numpy()
+    distance, nearest = cKDTree(found).query(np.column_stack([xs, ys]))
+    assert len(table) == 3 and len(set(nearest)) == 3, table
+    assert distance[0] < 0.05 and distance[1] < 0.005 and distance[2] < 0.005, distance
+
+
 def test_light_no_kept_fit_explains_becomes_a_start():
     # Three spheres; the fits kept account for two of them. One start appears, on the third, and none elsewhere;
     # with the third overlapping a kept sphere at 0.85 D, the start lies on its visible crescent.

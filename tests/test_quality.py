@@ -134,4 +134,9 @@ def test_a_tiff_stack_runs_with_the_frame_rate_given(tmp_path, capsys):
     assert "give --search-range PX, or --diameter-px and --fps" in capsys.readouterr().err
     assert main([*run, "--fps", "840", "--set", "metrics.min_track_frames=2"]) == 0
     stored = open_run(tmp_path / "run.h5")
-    assert stored.attrs["fps"] == 840.0 and stored.table("tracks").particle.nunique() == len(stored.table("tracks")) / 3
+    # Each of the 132 spheres wholly inside is one track through the three frames (of the lattice's 144, six are cut in
+    # half by the right edge and six lie R beyond it, their half-level tail found in some frames).
+    tracks = stored.table("tracks")
+    inside = tracks[tracks.groupby("particle").x.transform("max") < 255 - 10]
+    assert stored.attrs["fps"] == 840.0
+    assert inside.particle.nunique() == 132 and (inside.groupby("particle").size() == 3).all()

@@ -33,6 +33,11 @@ HIDDEN_BETTER_FIT = 0.8
 fraction of the squared residual they left without it: in a cluster its neighbours' fits improve with it."""
 
 
+BORDER_START_RADII = 0.2
+"""A candidate less than this (in R) inside the frame's border line, or beyond it, is a cap's (:func:`border_caps`):
+the distance transform of a cap peaks on the line, and the candidates are found on the frame shrunk by a factor of
+about D/10 px, whose pixel spans R/5."""
+
 HIDDEN_START_RADII = 1.8
 """A hidden sphere's start lies 0.9 D (in radii, 1.8 R) from the sphere that hides it: projections overlap down to
 about 0.8 D."""
@@ -42,13 +47,32 @@ HIDDEN_APART_RADII = 1.2
 """Two starts for hidden spheres at least 0.6 D (1.2 R) apart, the closest separation of candidates."""
 
 
+@numba.njit(nogil=True, cache=True, inline="always")
+def _from_line(side, x, y, height, width):  # pragma: no cover - compiled
+    """How far (x, y) lies inside the frame from its top (``side`` 0), bottom (1), left (2) or right (3) line, px."""
+    if side == 0:
+        return y
+    if side == 1:
+        return height - 1 - y
+    if side == 2:
+        return x
+    return width - 1 - x
+
+
 @numba.njit(nogil=True, cache=True, fastmath=FASTMATH)
 def border_caps(image, xs, ys, half, radius):  # pragma: no cover - compiled
     """Centres of spheres beyond the frame's edge whose caps show on it and that no (x, y) accounts for.
 
     Along each of the frame's four border lines, a run above ``half`` of half-length L is the chord of a circle of
     radius R at depth √(R² − L²) from the line, inside or outside the frame; a run with no centre near either place is
-    a cap of a sphere outside. Runs reaching a corner or longer than a diameter (touching caps) are left out.
+    a cap of a sphere outside. Only a centre less than R from the line accounts for a run as its own chord: a sphere
+    wholly inside that touches a cap beyond the edge lies near the cap's mirror image.
+    Runs reaching a corner or longer than a diameter (touching caps) are left out. A candidate in ``xs``, ``ys`` on or
+    beyond the line (:data:`BORDER_START_RADII`) within R of a cap's centre outside is that cap's, and moves there (in
+    place): the chords place a cap badly, each along its row or column through a centre that may be far off, or not
+    at all where the cap touches the sphere inside it (no half-level crossing between them). A candidate on the line
+    within R/2 of the centre inside still takes the run for its own chord: a cap less than R/2 deep stays where the
+    chords left it.
     """
     height, width = image.shape
     found_x = []
@@ -75,25 +99,31 @@ def border_caps(image, xs, ys, half, radius):  # pragma: no cover - compiled
                 if 0.0 < chord <= radius:
                     middle = 0.5 * (start + end)
                     depth = math.sqrt(radius * radius - chord * chord)
-                    for inward in (depth, -depth):
-                        if side == 0:
-                            cx, cy = middle, inward
-                        elif side == 1:
-                            cx, cy = middle, height - 1 - inward
-                        elif side == 2:
-                            cx, cy = inward, middle
-                        else:
-                            cx, cy = width - 1 - inward, middle
-                        known = False
-                        for m in range(xs.shape[0]):
-                            if (xs[m] - cx) ** 2 + (ys[m] - cy) ** 2 < tolerance2:
-                                known = True
-                                break
-                        if known:
-                            break
+                    if side < 2:
+                        inside_x = outside_x = middle
+                        inside_y, outside_y = (depth, -depth) if side == 0 else (height - 1 - depth, height - 1 + depth)
                     else:
-                        found_x.append(cx)
-                        found_y.append(cy)
+                        inside_y = outside_y = middle
+                        inside_x, outside_x = (depth, -depth) if side == 2 else (width - 1 - depth, width - 1 + depth)
+                    chord_of = False  # a centre inside that reaches the line: the run is its chord
+                    beside = False  # a centre near the one outside: the cap is known
+                    own = -1  # a candidate on or beyond the line near the centre outside: the cap's own
+                    for m in range(xs.shape[0]):
+                        reach = _from_line(side, xs[m], ys[m], height, width)
+                        if abs(reach) < radius and (xs[m] - inside_x) ** 2 + (ys[m] - inside_y) ** 2 < tolerance2:
+                            chord_of = True
+                            break
+                        off = (xs[m] - outside_x) ** 2 + (ys[m] - outside_y) ** 2
+                        beside |= off < tolerance2
+                        if reach < BORDER_START_RADII * radius and off < radius * radius:
+                            own = m
+                    if not chord_of:
+                        if own >= 0:
+                            xs[own] = outside_x
+                            ys[own] = outside_y
+                        elif not beside:
+                            found_x.append(outside_x)
+                            found_y.append(outside_y)
                 start = NOT_FOUND
             before = v
     return np.array(found_x, dtype=np.float64), np.array(found_y, dtype=np.float64)

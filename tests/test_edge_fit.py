@@ -99,7 +99,7 @@ def test_a_cap_beyond_the_edge_touching_a_sphere_inside_is_fitted_and_spares_it(
     # The cap's centre lies depth · R beyond the top edge, the sphere inside touches it from below: along the columns
     # between them the light never falls to half, so the chords cannot place the cap, and the sphere inside lies
     # near the mirror image of the cap's centre, where it took the cap's run along the edge for its own chord. A cap
-    # left out, or fitted pixels off, biased the sphere inside by 0.1 px (15 × its CRLB).
+    # left out, or fitted pixels off, biases the sphere inside (here 0.03 px before the fix).
     d = small_scene().diameter_px
     xs = np.array([200.3, 200.3, 200.3 + 1.02 * d])
     ys = np.array([-depth_radii * d / 2, -depth_radii * d / 2 + d, 80.6])

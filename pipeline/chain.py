@@ -23,7 +23,7 @@ import pandas as pd
 from pipeline.config import build, merge, stage_settings, to_mapping, to_toml
 from pipeline.detect import DetectionPlan, Detections, detect_movie, plan_detection
 from pipeline.errors import InputError
-from pipeline.link import Linking, Tracks, link_detections, plan_linking
+from pipeline.link import Linking, Tracks, first_spacing, link_detections, plan_linking
 from pipeline.metrics import Measurement, MetricsConfig, MovieResult, measure
 from pipeline.store import StreamedTable, file_fingerprint, open_run, save, write_stage
 
@@ -170,15 +170,16 @@ def link_into(
     progress: Progress | None = None,
 ) -> Linking:
     """Link detections (``frames`` with columns ``x, y``) into the run file ``target``'s ``tracks``, chunk by chunk;
-    the search range from ``settings`` or from D (px) and the fps (:func:`pipeline.link.plan_linking`). Returns the
-    linking, which counts what it linked.
+    the search range from ``settings`` or from D (px), the fps and the first frame's spacing
+    (:func:`pipeline.link.plan_linking`). Returns the linking, which counts what it linked.
 
     Raises
     ------
     InputError
         For a configuration that is not valid, no search range, or a NaN position, naming ``source``.
     """
-    linking = plan_linking(settings, diameter_px, fps, source)
+    spacing, frames = first_spacing(frames)
+    linking = plan_linking(settings, diameter_px, fps, source, spacing)
     table = StreamedTable(linking.chunks(frames, progress=progress), {"length": linking.lengths_of})
     attrs = {**(attrs or {}), **linking.attrs}
     attrs.update({"diameter_px": float(diameter_px)} if diameter_px else {})

@@ -25,12 +25,14 @@ if TYPE_CHECKING:
     import pandas as pd
 
 TABLE_SUFFIXES = (".csv", ".parquet")
-METHODS = ("fast", "accurate", "profile", "centroid", "radial-symmetry")
+METHODS = ("fast", "accurate", "profile", "centroid", "radial-symmetry", "spot")
 METHOD_HELP = (
     "fast: the ideal particle fitted on each sphere's edge (hundreds of frames/s); accurate: the whole frame's model "
     "jointly; profile: each sphere fitted inside its outline with the radial profile measured on the first frame "
     "(e.g. a specular sphere's highlight ring); centroid, radial-symmetry: model-free centres of radially symmetric "
-    "images (default: the configuration's, fast, or profile where the first frame's spheres are not bright disks)"
+    "images; spot: band-passed centroids of small blurred spots (colloids under a microscope; Crocker & Grier), D the "
+    "centroid mask's diameter (default: the configuration's, fast, or profile where the first frame's spheres are not "
+    "bright disks, or spot where it shows small spots and no layer of disks)"
 )
 
 

@@ -16,6 +16,7 @@ grow with the length of the movie. :class:`Linking` streams a movie's detections
 
 from __future__ import annotations
 
+import itertools
 import os
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -40,7 +41,7 @@ CANDIDATES_PER_TRACK = 3
 @dataclass(frozen=True)
 class LinkConfig:
     """How detections are linked (defaults in ``configs/link.toml``). The search range in px follows from D and fps
-    unless it is given.
+    unless it is given, and is at most :data:`SPACING_SHARE` of the first frame's spacing.
 
     Attributes
     ----------
@@ -61,8 +62,9 @@ class LinkConfig:
     memory: int = bounded(ge=0, le=1000)
     predict: bool
 
-    def search_range(self, diameter_px: float | None, fps: float | None) -> float:
-        """The search range in px: ``search_range_px`` if set, else ``max_speed × D / fps``.
+    def search_range(self, diameter_px: float | None, fps: float | None, spacing_px: float | None = None) -> float:
+        """The search range in px: ``search_range_px`` if set, else ``max_speed × D / fps``, and at most
+        :data:`SPACING_SHARE` of ``spacing_px`` where it is known (:func:`first_spacing`).
 
         Raises
         ------
@@ -73,7 +75,33 @@ class LinkConfig:
             return self.search_range_px
         if not diameter_px or not fps:
             raise ValueError("the search range needs D in px and the fps")
-        return self.max_speed_diameters_per_s * float(diameter_px) / float(fps)
+        speed_limit = self.max_speed_diameters_per_s * float(diameter_px) / float(fps)
+        if spacing_px is not None and np.isfinite(spacing_px) and spacing_px > 0:
+            return min(speed_limit, SPACING_SHARE * float(spacing_px))
+        return speed_limit
+
+
+SPACING_SHARE = 0.5
+"""A derived search range is at most this share of the median distance between nearest neighbours in the first
+frame: a sphere's own next position and its neighbour's are told apart only nearer than half the spacing. In a
+layer of spheres at 840 Hz the speed limit (0.5 D a frame) is the smaller; a slow camera on colloids (24 frames/s:
+17.5 D a frame) meets this bound instead."""
+
+
+def first_spacing(frames: Iterable[tuple[int, Mapping[str, np.ndarray]]]) -> tuple[float | None, Iterator]:
+    """The median distance (px) between nearest neighbours among the finite positions of the first frame of
+    ``frames`` (None with fewer than two), and the frames again, the first one included."""
+    iterator = iter(frames)
+    try:
+        first = next(iterator)
+    except StopIteration:
+        return None, iter(())
+    positions = np.column_stack([first[1]["x"], first[1]["y"]])
+    positions = positions[np.all(np.isfinite(positions), axis=1)]
+    if len(positions) < 2:
+        return None, itertools.chain([first], iterator)
+    distance = cKDTree(positions).query(positions, k=2)[0][:, 1]
+    return float(np.median(distance)), itertools.chain([first], iterator)
 
 
 @dataclass
@@ -378,10 +406,14 @@ def _tracks_chunk(parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> pd.
 
 
 def plan_linking(
-    settings: Mapping[str, Any], diameter_px: float | None, fps: float | None, source: str | os.PathLike[str]
+    settings: Mapping[str, Any],
+    diameter_px: float | None,
+    fps: float | None,
+    source: str | os.PathLike[str],
+    spacing_px: float | None = None,
 ) -> Linking:
     """A :class:`Linking` for the configuration ``settings`` (a mapping of :class:`LinkConfig`'s keys), its search
-    range from them or from D (px) and the fps.
+    range from them or from D (px), the fps and the first frame's spacing (:meth:`LinkConfig.search_range`).
 
     Raises
     ------
@@ -390,7 +422,7 @@ def plan_linking(
     """
     config = build(LinkConfig, settings, source="link.toml")
     try:
-        search_range = config.search_range(diameter_px, fps)
+        search_range = config.search_range(diameter_px, fps, spacing_px)
     except ValueError as error:
         raise InputError(source, f"{error}: give --search-range PX, or --diameter-px and --fps") from None
     return Linking(
@@ -464,8 +496,9 @@ def link_detections(
     data = to_mapping(config) if isinstance(config, LinkConfig) else merge(stage_settings("link"), config or {})
     data.update(settings)
     diameter_px, fps = diameter_px or known.get("diameter_px"), fps or known.get("fps")
-    linking = plan_linking(data, diameter_px, fps, "the detections")
-    tracks = pd.concat(list(linking.chunks(frames_of(table, "the detections"))), ignore_index=True)
+    spacing, frames = first_spacing(frames_of(table, "the detections"))
+    linking = plan_linking(data, diameter_px, fps, "the detections", spacing)
+    tracks = pd.concat(list(linking.chunks(frames)), ignore_index=True)
     tracks["length"] = linking.lengths_of(tracks)
     attrs = {**linking.attrs, **({"diameter_px": float(diameter_px)} if diameter_px else {})}
     attrs.update({"fps": float(fps)} if fps else {})

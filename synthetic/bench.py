@@ -44,12 +44,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import pandas as pd
+from scipy.spatial import cKDTree
 
 from pipeline import __version__
 from pipeline.config import build, defaults_folder, read_toml, stage_settings
 from pipeline.detect import DetectConfig, detect_movie, make_locator, plan_detection
+from pipeline.detect.spot import bandpass, candidates, centroids
 from pipeline.errors import InputError
 from pipeline.link import LinkConfig, Linking, Tracker, frames_of, link_detections
 from pipeline.metrics import MetricsConfig, Window, measure, voronoi_cells
@@ -815,7 +818,11 @@ BACKLIT = camera_overrides("backlit")
 
 
 def bench_detect(
-    repeats: int, frames: int, accuracy_frames: int, accuracy_phis: Sequence[float] = (0.50, 0.72, 0.80)
+    repeats: int,
+    frames: int,
+    accuracy_frames: int,
+    accuracy_phis: Sequence[float] = (0.50, 0.72, 0.80),
+    grainpipe: Sequence[str] | None = None,
 ) -> list[Table]:
     """The detection tables.
 
@@ -831,6 +838,8 @@ def bench_detect(
     prepares them; where it is the fast method, it is timed with its last steps on every second row too
     (``fast_last_stride``: what their every row costs). A last table gives the default's and trackpy's accuracy at
     each of ``accuracy_phis`` and three noise levels (:data:`NOISE_LEVELS`) on ``accuracy_frames`` frames each.
+    Small blurred spots close the stage: rendered ones against their truth (:func:`bench_spots`), and real colloids
+    against trackpy's walkthrough answer (:func:`bench_colloids`).
     """
     try:
         import trackpy
@@ -887,7 +896,239 @@ def bench_detect(
                 )
             )
         tables.append(_detect_accuracy(accuracy_frames, accuracy_phis, Path(folder), defaults, trackpy))
-    return tables
+        tables.append(bench_spots(repeats, max(2, frames // 10), Path(folder), trackpy))
+    command = list(grainpipe) if grainpipe is not None else [sys.executable, "-c", CLI_ENTRY]
+    return [*tables, *bench_colloids(repeats, command, trackpy)]
+
+
+SPOT_LOOK = ('camera.look="gaussian"', "optics.spot_sigma_diameters=0.05")
+"""Spots of σ = 0.05 D = 2.0 px at the spheres' centres: the paper window filmed as a microscope films colloids."""
+SPOT_TRACKPY_DIAMETERS = (7, 9, 11, 13)
+"""trackpy's ``diameter`` tried on the rendered spots (px)."""
+SPOT_TRACKPY_MINMASS = (0.0, 0.05, 0.1, 0.2, 0.4)
+"""trackpy's ``minmass`` tried on the rendered spots, as fractions of the 90th percentile of its masses unfiltered."""
+
+
+def bench_spots(repeats: int, frames: int, folder: Path, trackpy: Any) -> Table:
+    """The default, given nothing, on rendered spots (:data:`SPOT_LOOK`, φ = 0.72), against trackpy tuned on the
+    truth of the first two frames (:data:`SPOT_TRACKPY_DIAMETERS`: the best recall × precision, then RMS error)."""
+    scene, truth, path = bench_movie(("particles.phi=0.72", *SPOT_LOOK), frames, folder)
+    width, height = scene.camera.sensor_px
+    plan = plan_detection(path, look_check=False)
+    plan.movie.close()
+    prepare = plan.movie.prepare if isinstance(plan.movie, MappedMovie) else np.asarray
+    diameter = scene.diameter_px
+    with open_movie(path, Selection(stop=2)) as movie:
+        first = [frame for _, frame in movie]
+    best, best_score = None, None
+    for size in SPOT_TRACKPY_DIAMETERS:
+        top = float(np.percentile(trackpy.locate(first[0], size).mass, 90))
+        for share in SPOT_TRACKPY_MINMASS:
+            settings = {"diameter": size, "minmass": share * top}
+            found = pd.concat(
+                [trackpy.locate(f, **settings)[["x", "y"]].assign(frame=index) for index, f in enumerate(first)],
+                ignore_index=True,
+            )
+            shown = truth[truth.frame < 2]
+            result = figures(match(found, shown, diameter, (height, width)), diameter, (height, width))
+            score = (round(result["recall"] * result["precision"], 4), -result.get("sigma_over_crlb_rms_x", np.inf))
+            if best_score is None or score > best_score:
+                best, best_score = settings, score
+    assert best is not None
+    cores = default_workers()
+    methods = {
+        f"grainpipe default ({plan.config.method}), {cores} threads": (
+            lambda frame: plan.locator.locate_array(prepare(frame)),
+            cores,
+        ),
+        f"grainpipe default ({plan.config.method}), 1 thread": (
+            lambda frame: plan.locator.locate_array(prepare(frame)),
+            1,
+        ),
+        "trackpy.locate, 1 process": (lambda frame: trackpy.locate(frame, **best)[["x", "y"]].to_numpy(), 1),
+    }
+    rates: dict[str, list[float]] = {}
+    found_by: dict[str, pd.DataFrame] = {}
+    for _ in range(repeats):
+        for name, (locate, workers) in methods.items():
+            elapsed, table = _locate_movie(path, locate, workers, frames)
+            rates.setdefault(name, []).append(frames / elapsed)
+            found_by[name] = table
+    trackpy_rate = statistics.median(rates["trackpy.locate, 1 process"])
+    rows = []
+    for name in methods:
+        result = figures(match(found_by[name], truth, diameter, (height, width)), diameter, (height, width))
+        row = _accuracy_row(name, statistics.median(rates[name]), np.nan, trackpy_rate, result)
+        rows.append({**row, "D (px)": plan.config.diameter_px if name.startswith("grainpipe") else best["diameter"]})
+    return Table(
+        "detect_spots",
+        f"Detection of small blurred spots: the paper window at φ = 0.72 rendered as Gaussian spots of σ = 2.0 px, "
+        f"{frames} frames of an uncompressed 8-bit AVI, decoding included; median of {repeats}",
+        pd.DataFrame(rows).drop(columns=["ratio to decode"]),
+        note="The default is given nothing: it turns to the spot method and measures its mask (D) and threshold on "
+        "the first frame. trackpy.locate is tuned against the truth of the first two frames, diameter "
+        f"{', '.join(map(str, SPOT_TRACKPY_DIAMETERS))} px and minmass {', '.join(map(str, SPOT_TRACKPY_MINMASS))} "
+        "× the 90th percentile of its masses unfiltered (the best recall × precision, then RMS error): diameter "
+        f"{best['diameter']} px, minmass {best['minmass']:.0f}, its other settings its defaults. σ / CRLB as in the "
+        "tables above.",
+        formats={"recall": ".5f", "precision": ".5f"},
+    )
+
+
+REAL_FOOTAGE = Path(__file__).resolve().parent.parent / "tests" / "data" / "real"
+"""Footage no grainpipe code made, kept with the tests (``tests/data/real/README.md``)."""
+WALKTHROUGH = {"diameter": 11, "invert": True, "minmass": 20}
+"""trackpy's walkthrough settings for the bulk-water frames, as its users run them."""
+
+
+def bench_colloids(repeats: int, grainpipe: Sequence[str], trackpy: Any) -> list[Table]:
+    """The real bulk-water colloid frames (``tests/data/real/bulk_water``): ``grainpipe detect`` given nothing, as
+    a whole command (start-up included) and its locator alone, against trackpy's walkthrough answer
+    (``bulk_water_trackpy.csv``) and against ``trackpy.locate`` run with its settings on the same frames (read as
+    the answer was: ``cv2.imread`` in grey); and where the features of each list that the other lacks lie."""
+    folder = REAL_FOOTAGE / "bulk_water"
+    if not folder.is_dir():
+        raise InputError(folder, "holds the real colloid frames the benchmark compares on; run it from a clone")
+    reference = pd.read_csv(REAL_FOOTAGE / "bulk_water_trackpy.csv")
+    paths = sorted(folder.glob("*.png"))
+    grey = [cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) for path in paths]
+    plan = plan_detection(folder, look_check=False, fps=24.0)
+    plan.movie.close()
+    prepare = plan.movie.prepare if isinstance(plan.movie, MappedMovie) else np.asarray
+    with open_movie(folder) as movie:
+        frames = [frame for _, frame in movie]
+    timings: dict[str, list[float]] = {}
+    found: dict[str, pd.DataFrame] = {}
+    with tempfile.TemporaryDirectory() as scratch:
+        command = [*grainpipe, "detect", str(folder), "-o", str(Path(scratch) / "run.h5"), "--fps", "24", "--quiet"]
+        for _ in range(repeats):
+            timings.setdefault("command", []).append(timed_command(command)[0])
+            started = time.perf_counter()
+            rows = [plan.locator.locate_array(prepare(frame)) for frame in frames]
+            timings.setdefault("locator", []).append(time.perf_counter() - started)
+            started = time.perf_counter()
+            theirs = [trackpy.locate(frame, **WALKTHROUGH) for frame in grey]
+            timings.setdefault("trackpy", []).append(time.perf_counter() - started)
+        found["grainpipe"] = pd.concat(
+            [pd.DataFrame({"frame": i, "x": r[:, 0], "y": r[:, 1]}) for i, r in enumerate(rows)], ignore_index=True
+        )
+        found["trackpy"] = pd.concat([t[["x", "y"]].assign(frame=i) for i, t in enumerate(theirs)], ignore_index=True)
+    count = len(frames)
+    anchor = statistics.median(timings["trackpy"]) / count
+    rows_out = []
+    for name, key, seconds in (
+        (
+            f"grainpipe detect, given nothing (method {plan.config.method}, D = {plan.config.diameter_px:.0f} px), "
+            "whole command",
+            "grainpipe",
+            statistics.median(timings["command"]),
+        ),
+        ("grainpipe's spot locator alone, 1 thread", "grainpipe", statistics.median(timings["locator"])),
+        ("trackpy.locate, walkthrough settings, 1 process", "trackpy", statistics.median(timings["trackpy"])),
+    ):
+        agreement = colloid_agreement(found[key], reference)
+        rows_out.append(
+            {
+                "method": name,
+                "features per frame": len(found[key]) / count,
+                "trackpy's within 1 px": agreement["theirs_matched"],
+                "ours within 1 px of trackpy's": agreement["ours_matched"],
+                "median distance (px)": agreement["median_distance"],
+                "ms per frame": 1e3 * seconds / count,
+                "ratio to trackpy": anchor / (seconds / count),
+            }
+        )
+    accounts = colloid_accounts(frames, prepare, plan, found["grainpipe"], reference)
+    return [
+        Table(
+            "detect_colloids",
+            f"Real colloids: the {count} bulk-water frames (640 × 424 px, 1 µm spheres in water, dark on a bright "
+            f"field) against trackpy's walkthrough answer ({len(reference)} features); median of {repeats}",
+            pd.DataFrame(rows_out),
+            note="trackpy's answer is a peer's, not the truth: its walkthrough tunes minmass by eye. Its settings: "
+            "locate(frame, 11, invert=True, minmass=20) on the frame read in grey by cv2.imread; grainpipe reads "
+            "the RGBA frames and converts them itself. 'whole command' is grainpipe detect from start-up to the run "
+            "file written, decoding included; the locator and trackpy are timed on frames already in memory.",
+        ),
+        Table(
+            "detect_colloids_rest",
+            "Real colloids: where the features of each list that the other lacks within 1 px lie",
+            accounts,
+        ),
+    ]
+
+
+def colloid_agreement(found: pd.DataFrame, reference: pd.DataFrame) -> dict[str, float]:
+    """The share of the ``reference`` features with one of ``found`` within 1 px (frame by frame), the share of
+    ``found`` with a reference feature within 1 px, and the median distance of the matched."""
+    matched_theirs = matched_ours = 0
+    distances = []
+    for frame, theirs in reference.groupby("frame"):
+        ours = found[found.frame == frame][["x", "y"]].to_numpy()
+        points = theirs[["x", "y"]].to_numpy()
+        if not len(ours):
+            continue
+        distance = cKDTree(ours).query(points)[0]
+        matched_theirs += int(np.sum(distance <= 1.0))
+        matched_ours += int(np.sum(cKDTree(points).query(ours)[0] <= 1.0))
+        distances.append(distance[distance <= 1.0])
+    return {
+        "theirs_matched": matched_theirs / len(reference),
+        "ours_matched": matched_ours / max(len(found), 1),
+        "median_distance": float(np.median(np.concatenate(distances))) if distances else math.nan,
+    }
+
+
+def colloid_accounts(
+    frames: list[np.ndarray], prepare: Any, plan: Any, found: pd.DataFrame, reference: pd.DataFrame
+) -> pd.DataFrame:
+    """Each list's features without a match in the other within 1 px, by where they lie: trackpy's below the spot
+    method's mass threshold (a candidate of the band-pass within 1 px), placed 1–3 px from one of ours, within the
+    mask of the frame's edge, or where the band-pass has no spot (its maxima on faint haze); ours within trackpy's
+    separation (12 px) of another of ours (trackpy keeps the brighter of such a pair), or elsewhere."""
+    radius = int((plan.config.diameter_px - 1) // 2)
+    theirs_counts = dict.fromkeys(("below the mass threshold", "placed 1–3 px apart", "at the edge", "no spot"), 0)
+    ours_counts = dict.fromkeys(("within 12 px of another of ours", "elsewhere"), 0)
+    for index, frame in enumerate(frames):
+        theirs = reference[reference.frame == index][["x", "y"]].to_numpy()
+        ours = found[found.frame == index][["x", "y"]].to_numpy()
+        height, width = frame.shape
+        band = bandpass(prepare(frame), radius)
+        every = centroids(band, *candidates(band, radius), radius)[:, :2]
+        distance = cKDTree(ours).query(theirs)[0]
+        nearest_candidate = cKDTree(every).query(theirs)[0]
+        edge = np.minimum.reduce([theirs[:, 0], theirs[:, 1], width - 1 - theirs[:, 0], height - 1 - theirs[:, 1]])
+        missed = distance > 1.0
+        cut = missed & (nearest_candidate <= 1.0)
+        apart = missed & ~cut & (distance <= 3.0)
+        at_edge = missed & ~cut & ~apart & (edge < radius + 1)
+        theirs_counts["below the mass threshold"] += int(cut.sum())
+        theirs_counts["placed 1–3 px apart"] += int(apart.sum())
+        theirs_counts["at the edge"] += int(at_edge.sum())
+        theirs_counts["no spot"] += int((missed & ~cut & ~apart & ~at_edge).sum())
+        alone = cKDTree(theirs).query(ours)[0] > 1.0
+        crowded = cKDTree(ours).query(ours, k=2)[0][:, 1] < 12.0
+        ours_counts["within 12 px of another of ours"] += int((alone & crowded).sum())
+        ours_counts["elsewhere"] += int((alone & ~crowded).sum())
+    rows = [
+        {
+            "list": "trackpy's, none of ours within 1 px",
+            "where": where,
+            "features": n,
+            "share of the list": n / len(reference),
+        }
+        for where, n in theirs_counts.items()
+    ]
+    rows += [
+        {
+            "list": "ours, none of trackpy's within 1 px",
+            "where": where,
+            "features": n,
+            "share of the list": n / len(found),
+        }
+        for where, n in ours_counts.items()
+    ]
+    return pd.DataFrame(rows)
 
 
 def _detect_accuracy(frames: int, phis: Sequence[float], folder: Path, defaults: dict, trackpy: Any) -> Table:
@@ -1276,7 +1517,7 @@ def stage_tables(stage: str, size: BenchSize, grainpipe: Sequence[str]) -> list[
     if stage == "render":
         return bench_render(size.repeats, size.rendered_frames)
     if stage == "detect":
-        return bench_detect(size.repeats, size.detected_frames, size.accuracy_frames, size.accuracy_phis)
+        return bench_detect(size.repeats, size.detected_frames, size.accuracy_frames, size.accuracy_phis, grainpipe)
     if stage == "link":
         return bench_link(size.repeats, size.linked_frames)
     if stage == "metrics":

@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 
 from pipeline.cli import main
-from pipeline.link import Tracker, assign
+from pipeline.link import SPACING_SHARE, Tracker, assign, link_detections
 from pipeline.store import open_run, write_stage
 from synthetic.validate import link_figures
 
@@ -96,6 +96,33 @@ def test_hard_cases():
         tracker.link(20, np.zeros((0, 2)))
     with pytest.raises(ValueError, match="positive"):
         Tracker(search_range=-1.0)
+
+
+def test_a_slow_camera_keeps_the_search_range_under_half_the_spacing():
+    """Spots 10 px apart on a square lattice, each moving 2 px a frame, at 24 frames/s: the speed limit for
+    vibrated spheres (420 D/s) would reach 192 px a frame; the range derived is half the spacing, 5 px, and every
+    spot keeps its own track."""
+    grid = np.array([(10.0 * i, 10.0 * j) for i in range(8) for j in range(8)])
+    frames = [grid + np.array([2.0 * t, 0.0]) for t in range(4)]
+    table = pd.DataFrame(
+        {
+            "frame": np.repeat(np.arange(4), len(grid)),
+            "x": np.concatenate(frames)[:, 0],
+            "y": np.concatenate(frames)[:, 1],
+        }
+    )
+    tracks = link_detections(table, diameter_px=11.0, fps=24.0)
+    assert tracks.attrs["search_range_px"] == pytest.approx(SPACING_SHARE * 10.0)
+    ids = tracks.table.sort_values(["frame", "x", "y"]).particle.to_numpy().reshape(4, -1)
+    assert len(np.unique(ids[0])) == len(grid) and np.all(ids == ids[0])
+
+
+def test_a_camera_at_840_hz_keeps_the_speed_limit():
+    """The same lattice at 840 Hz with D = 8 px: the speed limit, 0.5 D = 4 px a frame, is under half the spacing
+    and is the range."""
+    grid = np.array([(10.0 * i, 10.0 * j) for i in range(8) for j in range(8)])
+    table = pd.DataFrame({"frame": np.zeros(len(grid), int), "x": grid[:, 0], "y": grid[:, 1]})
+    assert link_detections(table, diameter_px=8.0, fps=840.0).attrs["search_range_px"] == pytest.approx(4.0)
 
 
 def test_assignment_is_globally_optimal_not_greedy():

@@ -1,6 +1,6 @@
 """Detection and sub-pixel localization of spheres: each frame's spheres found and fitted, and a whole movie's.
 
-``method`` in :class:`DetectConfig` picks one of five methods (:func:`make_locator` builds it). Two fit the ideal
+``method`` in :class:`DetectConfig` picks one of six methods (:func:`make_locator` builds it). Two fit the ideal
 particle I(r) = [1 − tanh((r − D/2)/w)]/2, after the convolution-based least-squares method of the authors' lab
 (M. D. Shattuck, Levich Institute):
 
@@ -19,6 +19,12 @@ Two assume only that a sphere's image is radially symmetric (:mod:`~pipeline.det
 
 * ``centroid``: the iterative intensity centroid (Crocker & Grier 1996);
 * ``radial-symmetry``: the radial-symmetry centre (Parthasarathy 2012).
+
+One finds small blurred spots, which have no outline to fit (:mod:`~pipeline.detect.spot`):
+
+* ``spot``: band-passed centroids with a mass threshold between the plate's texture and the spots (Crocker & Grier
+  1996), for colloids under a microscope. Where the first frame shows no layer of disks but shows such spots, the
+  default becomes it (:mod:`~pipeline.detect.movie`).
 
 Around them: the frame operations they share (:mod:`~pipeline.detect.frame_ops`), D for a movie whose D is not
 known (:mod:`~pipeline.detect.diameter`), the light and the plate behind the spheres

@@ -7,7 +7,7 @@ from typing import Literal
 
 from pipeline.config import bounded
 
-METHODS = ("fast", "accurate", "profile", "centroid", "radial-symmetry")
+METHODS = ("fast", "accurate", "profile", "centroid", "radial-symmetry", "spot")
 
 
 @dataclass(frozen=True)
@@ -19,19 +19,20 @@ class DetectConfig:
 
     ``method`` is one of :data:`METHODS` (:mod:`pipeline.detect`; the model-free methods use only D,
     ``separation_diameters`` and ``threshold``, the profile method ``edge_width_px`` too, to keep its fit 2w inside
-    the outline). ``diameter_px`` and ``edge_width_px`` describe the ideal particle fitted, [1 − tanh((r − D/2)/w)]/2
-    (``diameter_px`` 0: estimate D from the movie, :func:`pipeline.detect.diameter.estimated_diameter`). The fast
-    method takes ``fast_steps`` Gauss–Newton steps, the last two on every ``fast_last_stride``-th row (its accuracy
-    knob), fitting each sphere's apparent size too with ``fit_size`` (out-of-plane movies); the accurate one steps
-    until no centre moves by more than ``tolerance_px``, or for at most ``iterations`` steps. With ``flat_field``,
-    frames are divided by the illumination estimated from the first one
-    (:func:`pipeline.detect.background.estimate_illumination`); with ``plate_map``, the fast method fits against the
-    plate's static texture estimated from the movie (:func:`pipeline.detect.background.estimate_plate`). With
-    ``refuse_unusable``, a movie whose first frame shows no layer of spheres (:mod:`pipeline.detect.quality`) is
-    refused; without, it is detected and its run marked unusable.
+    the outline; the spot method only D, its centroid mask's diameter, and ``polarity``). ``diameter_px`` and
+    ``edge_width_px`` describe the ideal particle fitted, [1 − tanh((r − D/2)/w)]/2 (``diameter_px`` 0: estimate D
+    from the movie, :func:`pipeline.detect.diameter.estimated_diameter`). The fast method takes ``fast_steps``
+    Gauss–Newton steps, the last two on every ``fast_last_stride``-th row (its accuracy knob), fitting each sphere's
+    apparent size too with ``fit_size`` (out-of-plane movies); the accurate one steps until no centre moves by more
+    than ``tolerance_px``, or for at most ``iterations`` steps. With ``flat_field``, frames are divided by the
+    illumination estimated from the first one (:func:`pipeline.detect.background.estimate_illumination`); with
+    ``plate_map``, the fast method fits against the plate's static texture estimated from the movie
+    (:func:`pipeline.detect.background.estimate_plate`). With ``refuse_unusable``, a movie whose first frame shows
+    no layer of spheres (:mod:`pipeline.detect.quality`) is refused; without, it is detected and its run marked
+    unusable.
     """
 
-    method: Literal["fast", "accurate", "profile", "centroid", "radial-symmetry"]
+    method: Literal["fast", "accurate", "profile", "centroid", "radial-symmetry", "spot"]
     polarity: Literal["auto", "bright", "dark"]
     diameter_px: float = bounded(ge=0)
     edge_width_px: float = bounded(gt=0)

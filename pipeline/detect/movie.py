@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.config import build, merge, stage_settings, to_mapping
-from pipeline.detect.appearance import Appearance, decide_appearance, decide_polarity, inverted
+from pipeline.detect.appearance import Appearance, decide_appearance, decide_polarity, full_scale, inverted
 from pipeline.detect.background import FlatFielded, estimate_illumination, estimate_plate
 from pipeline.detect.config import DetectConfig
 from pipeline.detect.diameter import estimated_diameter
@@ -28,11 +28,15 @@ from pipeline.detect.frame_ops import saturation
 from pipeline.detect.locator import COLUMNS, Locator
 from pipeline.detect.look import look_note, method_for_look
 from pipeline.detect.methods import make_locator
-from pipeline.detect.quality import SATURATED_NOTE, assess, too_dim, too_saturated, unsaturated
+from pipeline.detect.quality import SATURATED_NOTE, Quality, assess, too_dim, too_saturated, unsaturated
+from pipeline.detect.spot import MIN_RADIUS_PX, SpotLocator, measure_spots
 from pipeline.errors import InputError
 from pipeline.parallel import ordered_map
 from pipeline.readers import MappedMovie, MovieBroken, MovieReader, Selection, movie_of
 
+SPOT_EDGE_WIDTHS = 4.0
+"""An ideal particle narrower than this many edge widths w (D/2 < 2w) has no plateau: its image is its edge's blur,
+a spot, and the default finds it as one (the fast method's candidates miss most such disks)."""
 ROWS_PER_CHUNK = 1 << 16
 """Detections are handed on in chunks of at least this many rows (and one frame's at most more)."""
 PLATE_FRAMES = 100
@@ -42,7 +46,7 @@ PLATE_FRAMES = 100
 @dataclass(frozen=True)
 class Note:
     """A decision detection made, or something it saw, in words: ``topic`` is one of ``colour``, ``polarity``,
-    ``diameter``, ``method``, ``light``, ``plate``, ``look`` and ``quality``."""
+    ``diameter``, ``method``, ``threshold``, ``light``, ``plate``, ``look``, ``saturation`` and ``quality``."""
 
     topic: str
     text: str
@@ -190,7 +194,8 @@ def detect_movie(
         ``configs/detect.toml``.
     method
         A method by name, kept whatever the spheres look like; without one the configuration's is used, and the
-        fast default becomes the profile method where the spheres are not bright disks.
+        fast default becomes the profile method where the spheres are not bright disks, or the spot method where
+        the first frame shows small spots and no layer of disks.
     diameter_px
         D in px; default the movie's own (an HDF5 stack may record it), else the configuration's (0: estimated).
     frames, region
@@ -301,9 +306,10 @@ def _decide(
     clipped = too_saturated(as_read) if config.diameter_px == 0 else None
     if clipped is not None:
         raise InputError(reader.path, f"frame {start}: {clipped}")
+    if config.method == "spot":
+        return _finish(reader, config.diameter_px == 0, *_spots(reader, config, as_read, notes), as_read, look_check)
+    asked, noted = config, list(notes)
     appearance, estimate = _appearance(reader, config, as_read, notes)
-    if appearance.changes_frames:
-        reader = MappedMovie(reader, appearance.prepare)
     first = appearance.prepare(as_read)
     estimated = config.diameter_px == 0
     if estimated:
@@ -320,6 +326,18 @@ def _decide(
                 f"D = {diameter:.2f} px, estimated from frame {start} by {how} (give --diameter-px to set it)",
             )
         )
+    if not method_given and config.diameter_px < SPOT_EDGE_WIDTHS * config.edge_width_px:
+        spotted = _spots_instead(
+            reader,
+            asked,
+            as_read,
+            noted,
+            f"the disks fitted to frame {start} would be {config.diameter_px:.2f} px across, under the "
+            f"{SPOT_EDGE_WIDTHS:g} w = {SPOT_EDGE_WIDTHS * config.edge_width_px:g} px of an ideal particle without "
+            "a plateau",
+        )
+        if spotted is not None:
+            return _finish(reader, asked.diameter_px == 0, *spotted, as_read, look_check)
     chosen, share = (config.method, math.nan) if method_given else method_for_look(first, config)
     if chosen != config.method:
         config = dataclasses.replace(config, method=chosen)
@@ -334,6 +352,100 @@ def _decide(
     locator, light = _flat_fielded(reader, config, first, notes)
     valid = unsaturated(as_read)
     quality = assess(first, locator.locate_array(first), config, judge_model=not method_given, valid=valid)
+    if not quality.usable and not method_given:
+        spotted = _spots_instead(
+            reader, asked, as_read, noted, f"frame {start} shows no layer of disks ({' and '.join(quality.problems)})"
+        )
+        if spotted is not None:
+            return _finish(reader, asked.diameter_px == 0, *spotted, as_read, look_check)
+    return _finish(reader, estimated, notes, appearance, config, locator, light, quality, as_read, look_check)
+
+
+def _spots_instead(
+    reader: MovieReader, config: DetectConfig, as_read: np.ndarray, notes: list[Note], why: str
+) -> tuple[list[Note], Appearance, DetectConfig, Locator, None, Quality] | None:
+    """The spot method's decisions (:func:`_spots`) where the default turns to it for the reason ``why``; None where
+    the first frame shows no spots either, or spots that are no usable layer."""
+    try:
+        spotted = _spots(reader, config, as_read, notes, why)
+    except InputError:
+        return None
+    return spotted if spotted[-1].usable else None
+
+
+def _spots(
+    reader: MovieReader, config: DetectConfig, as_read: np.ndarray, notes: list[Note], instead: str | None = None
+) -> tuple[list[Note], Appearance, DetectConfig, Locator, None, Quality]:
+    """The spot method's decisions (:func:`pipeline.detect.spot.measure_spots` on the first frame as read): the
+    spots' polarity (as configured, or decided), the centroid mask (from D where given, else measured) and the mass
+    threshold; dark spots are inverted. ``instead`` says why the default turns to spots, where it does.
+
+    Raises
+    ------
+    InputError
+        If the first frame shows no spots.
+    """
+    start = reader.selection.start
+    dark = None if config.polarity == "auto" else config.polarity == "dark"
+    radius = max(MIN_RADIUS_PX, int((config.diameter_px - 1) // 2)) if config.diameter_px else None
+    try:
+        look = measure_spots(as_read, radius, dark)
+    except ValueError as error:
+        raise InputError(reader.path, f"frame {start}: the spot method: {error}") from None
+    notes = list(notes)
+    appearance = (
+        Appearance(True, np.ones(as_read.shape, np.float32), full_scale(as_read)) if look.dark else Appearance(False)
+    )
+    if not config.diameter_px:
+        config = dataclasses.replace(config, diameter_px=look.diameter_px)
+    config = dataclasses.replace(config, method="spot")
+    first = appearance.prepare(as_read)
+    locator = SpotLocator(config, look.min_mass)
+    quality = assess(first, locator.locate_array(first), config, judge_model=False, valid=unsaturated(as_read))
+    if instead is not None:
+        notes.append(
+            Note(
+                "method",
+                f"{instead}; it shows {quality.spheres_inside} small spots, whose masses stand "
+                f"{look.class_ratio:.1f} times apart from the plate's texture: they are found as spots (--method spot)",
+            )
+        )
+    if look.dark:
+        why = "polarity = dark" if dark else "the inverted frame's spots stand further apart from its texture"
+        notes.append(
+            Note("polarity", f"the spots of frame {start} are darker than the plate ({why}); frames are inverted")
+        )
+    if radius is None:
+        notes.append(
+            Note(
+                "diameter",
+                f"D = {config.diameter_px:.0f} px, the centroid mask's diameter (its radius twice the spots' radius of "
+                f"gyration, measured on frame {start}; give --diameter-px to set it)",
+            )
+        )
+    notes.append(Note("threshold", f"spots are those of a mass above {look.min_mass:.3g}, measured on frame {start}"))
+    return notes, appearance, config, locator, None, quality
+
+
+def _finish(
+    reader: MovieReader,
+    estimated: bool,
+    notes: list[Note],
+    appearance: Appearance,
+    config: DetectConfig,
+    locator: Locator,
+    light: np.ndarray | None,
+    quality: Quality,
+    as_read: np.ndarray,
+    look_check: bool,
+) -> DetectionPlan:
+    """The plan of the frames prepared by ``appearance`` (``reader`` as read) fitted by ``locator``, whose first
+    frame's quality is ``quality``: its notes of saturation, quality and look, the plate's texture for the fast
+    method, and the run file's attributes."""
+    start = reader.selection.start
+    if appearance.changes_frames:
+        reader = MappedMovie(reader, appearance.prepare)
+    first = appearance.prepare(as_read)
     if quality.saturated > SATURATED_NOTE:
         notes.append(
             Note(

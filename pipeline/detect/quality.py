@@ -129,8 +129,9 @@ def too_saturated(frame: np.ndarray) -> str | None:
         return None
     return (
         f"{share:.0%} of the pixels are saturated (at {saturation(frame.dtype):g}): the spheres are clipped flat and "
-        "their gaps closed, so D cannot be told from them; give --diameter-px D (the fast method then fits each "
-        "sphere's unclipped edge), or shorten the exposure or lower the gain"
+        "their gaps closed, so D cannot be told from them, and no method places such spheres near the Cramér–Rao "
+        "bound: shorten the exposure or lower the gain (--diameter-px D fits each sphere's unclipped edge anyway, "
+        "many times less precisely)"
     )
 
 

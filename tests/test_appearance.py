@@ -90,7 +90,7 @@ def test_twelve_bit_data_in_the_high_bits_is_detected_as_in_the_low_bits(movie):
     high = pipeline.detect_movie(frames << 4, workers=1)  # values in steps of 16
     assert low.diameter_px == pytest.approx(high.diameter_px, rel=1e-6)
     assert len(low.table) == len(high.table)
-    # The fast method stops two Gauss-Newton steps from starts that the rounding of the shrunk frame moves: the same
+    # The fast method stops three Gauss-Newton steps from starts that the rounding of the shrunk frame moves: the same
     # within a tenth of the CRLB (about 0.01 px) away from the edge, and of half of it for caps cut by the edge.
     x, y = low.table.x, low.table.y
     inside = ((x >= 20) & (x <= 491) & (y >= 20) & (y <= 491)).to_numpy()

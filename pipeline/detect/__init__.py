@@ -5,7 +5,7 @@ particle I(r) = [1 − tanh((r − D/2)/w)]/2, after the convolution-based least
 (M. D. Shattuck, Levich Institute):
 
 * ``fast`` (the default, :mod:`~pipeline.detect.edge_fit`): every sphere fitted on its own edge annulus, neighbours
-  held as they stand, two Gauss–Newton steps; spheres its candidates miss are searched for
+  held as they stand, three Gauss–Newton steps; spheres its candidates miss are searched for
   (:mod:`~pipeline.detect.hidden`). Where the first frame's spheres are not bright disks, the fast default becomes
   the profile method (:mod:`~pipeline.detect.look`).
 * ``accurate`` (:mod:`~pipeline.detect.joint_fit`): every sphere refined against the model of the whole frame.

@@ -35,7 +35,9 @@ pixels instead of the whole frame, and all the work is in compiled loops over th
    all but the last two use about :data:`COARSE_ROWS` rows, and the last two every ``fast_last_stride``-th (the
    accuracy knob; two, because a single step from the centre that a subset of rows gave keeps that subset's
    preference for one axis: the detections of a transposed frame were not the transposed detections), and the last
-   narrows the annulus to :data:`FINE_HALF_WIDTH_PX` about a centre that is already close. A cap, a sphere whose
+   narrows the annulus to :data:`FINE_HALF_WIDTH_PX` about a centre that is already close. Every step after the
+   first weighs each pixel by Huber's weight, so that light the model lacks pulls little (:data:`HUBER_NOISES`).
+   A cap, a sphere whose
    centre lies beyond the frame's edge, shows too little of itself to tell its peak and plate level from its
    centre: it takes those of the nearest sphere wholly inside and fits its centre alone. A fit that failed
    from its chord start (in a cluster of overlapping projections a chord may cross other spheres' edges)
@@ -274,6 +276,15 @@ def _solve(m, v, lower, x, column):  # pragma: no cover - compiled
     return True, inverse_xx, inverse_yy
 
 
+HUBER_NOISES = 1.5
+"""In every Gauss–Newton step after the first, a pixel whose residual exceeds this many times the frame's typical
+annulus noise (the median over the spheres of their RMS residual in the step before) pulls on the fit as one at
+that limit would (Huber's M-estimator: P. J. Huber, Ann. Math. Statist. 35, 73 (1964)). Light the model lacks — a
+cap beyond the frame's edge that was not found, a glint — then moves a sphere's centre far less; the typical
+sphere, whose residuals are noise, keeps nearly all its weight (bench detect_noise: the RMS error over the CRLB at
+φ = 0.80 falls from 1.77 to 1.38, the robust one stays at 1.3)."""
+
+
 @numba.njit(nogil=True, cache=True, fastmath=FASTMATH)
 def _normal_equations(
     dx,
@@ -292,11 +303,13 @@ def _normal_equations(
     transparency,
     slope,
     scale,
+    limit,
     sums,
 ):
     # pragma: no cover - compiled
     """Fill ``sums`` with the normal equations of one sphere's annulus pixels (the first ``pixels`` of the buffers)
-    for its (x, y, A, B, q): JᵀJ's upper triangle row by row, then Jᵀr, then Σr²; the terms of q only ``with_size``
+    for its (x, y, A, B, q), each pixel weighted by Huber's min(1, ``limit`` / |r|) (every pixel 1 for a ``limit`` of
+    0): JᵀWJ's upper triangle row by row, then JᵀWr, then Σr² unweighted; the terms of q only ``with_size``
     (left at 0 otherwise: in the plane, 21 sums a pixel take a third longer than 15). One flat loop, its sums in the
     order of the pixels (:data:`pipeline.compiled.FASTMATH`).
 
@@ -317,10 +330,14 @@ def _normal_equations(
         contrast = peak - plate * seen[j] - behind[j]
         g = contrast * front * (slope[i] + (slope[i + 1] - slope[i]) * f)
         residual = value[j] - (glow[j] if in_front else 0.0) - front * (peak - contrast * t)
-        jx = -g * size * dx[j]
-        jy = -g * size * dy[j]
-        ja = front * (1.0 - t)
-        jb = front * t * seen[j]
+        squares += residual * residual
+        # Huber's weight min(1, limit / |r|), as its square root on the residual and on the Jacobian.
+        w = math.sqrt(limit / abs(residual)) if limit > 0.0 and abs(residual) > limit else 1.0
+        residual *= w
+        jx = -g * size * dx[j] * w
+        jy = -g * size * dy[j] * w
+        ja = front * (1.0 - t) * w
+        jb = front * t * seen[j] * w
         s00 += jx * jx
         s01 += jx * jy
         s02 += jx * ja
@@ -335,9 +352,8 @@ def _normal_equations(
         v1 += jy * residual
         v2 += ja * residual
         v3 += jb * residual
-        squares += residual * residual
         if with_size:
-            jq = 0.5 * g * r2
+            jq = 0.5 * g * r2 * w
             s04 += jx * jq
             s14 += jy * jq
             s24 += ja * jq
@@ -373,7 +389,8 @@ def fit_edges(image, model, fits, steps, active):  # pragma: no cover - compiled
     (:data:`Fits`): ``ep`` gets each centre's standard error (inf where the normal equations are singular), ``noise``
     the RMS residual of its annulus. With ``model.fit_size`` (:data:`EdgeModel`), also q = (R / R_sphere)², so that
     each sphere's apparent radius may differ from R (out of the plane, the nearer spheres look larger; within
-    ±10 %). Only the spheres marked ``active`` step; the others stay as they are and serve as neighbours.
+    ±10 %). Only the spheres marked ``active`` step; the others stay as they are and serve as neighbours. Every step
+    after the first weighs the pixels by Huber's weight (:data:`HUBER_NOISES`).
 
     Each step gathers each sphere's annulus with its neighbours as they stand (:func:`gather`): those that have
     stepped already in this sweep at their new centres and peaks (Gauss–Seidel, in the order of the spheres; the
@@ -415,6 +432,11 @@ def fit_edges(image, model, fits, steps, active):  # pragma: no cover - compiled
         starts, near = neighbours(xs, ys, 2.0 * largest + FIT_HALF_WIDTH_PX + TRANSMITTANCE_REACH_PX[1])
         if fit_size:
             bottom_first(starts, near, sizes)
+        limit = 0.0
+        if step_index > 0:
+            fitted = noise[np.isfinite(noise) & (noise > 0.0)]
+            if fitted.shape[0]:
+                limit = HUBER_NOISES * np.median(fitted)
         for m in range(count):
             if not active[m]:
                 continue
@@ -471,6 +493,7 @@ def fit_edges(image, model, fits, steps, active):  # pragma: no cover - compiled
                 transparency,
                 slope,
                 scale,
+                limit,
                 sums,
             )
             k = 0

@@ -34,6 +34,7 @@ import math
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 
 from pipeline.detect.config import DetectConfig
@@ -123,37 +124,63 @@ def _mask(radius: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return (dx * dx + dy * dy <= radius * radius).astype(np.float32), dx, dy
 
 
-def centroids(band: np.ndarray, x: np.ndarray, y: np.ndarray, radius: int) -> np.ndarray:
-    """Rows (x, y, mass, size, ecc, signal) of the spots whose candidates are at integer (x, y) (module docstring):
-    mass, the band-passed brightness under the mask; size, its radius of gyration; ecc, the eccentricity of its
-    second moments; signal, its peak."""
+@numba.njit(nogil=True, cache=True)
+def _centroid_rows(band, xs, ys, radius, rows):  # pragma: no cover - compiled
+    """Fill ``rows`` (x, y, mass, size, ecc, signal) for the candidates at integer (xs, ys) (:func:`centroids`)."""
     height, width = band.shape
-    mask, dx, dy = _mask(radius)
-    weights = np.maximum(band, 0.0)
-    cx, cy = x.copy(), y.copy()
-    for _ in range(CENTROID_STEPS):
-        patch = weights[cy[:, None, None] + dy.astype(np.int64), cx[:, None, None] + dx.astype(np.int64)] * mask
-        mass = patch.sum(axis=(1, 2), dtype=np.float64)
-        total = np.where(mass > 0, mass, 1.0)
-        off_x = (patch * dx).sum(axis=(1, 2), dtype=np.float64) / total
-        off_y = (patch * dy).sum(axis=(1, 2), dtype=np.float64) / total
-        step_x = np.where(off_x > SHIFT_PX, 1, np.where(off_x < -SHIFT_PX, -1, 0))
-        step_y = np.where(off_y > SHIFT_PX, 1, np.where(off_y < -SHIFT_PX, -1, 0))
-        moved_x = np.clip(cx + step_x, radius, width - 1 - radius)
-        moved_y = np.clip(cy + step_y, radius, height - 1 - radius)
-        if np.array_equal(moved_x, cx) and np.array_equal(moved_y, cy):
-            break
-        cx, cy = moved_x, moved_y
-    rx = dx[None] - off_x[:, None, None]
-    ry = dy[None] - off_y[:, None, None]
-    mxx = (patch * rx * rx).sum(axis=(1, 2), dtype=np.float64) / total
-    myy = (patch * ry * ry).sum(axis=(1, 2), dtype=np.float64) / total
-    mxy = (patch * rx * ry).sum(axis=(1, 2), dtype=np.float64) / total
-    second = mxx + myy
-    ecc = np.sqrt((mxx - myy) ** 2 + 4.0 * mxy * mxy) / np.where(second > 0, second, 1.0)
-    return np.column_stack(
-        [cx + off_x, cy + off_y, mass, np.sqrt(second), ecc, patch.max(axis=(1, 2)).astype(np.float64)]
-    )
+    reach2 = radius * radius
+    for n in range(xs.shape[0]):
+        cx, cy = xs[n], ys[n]
+        mass = off_x = off_y = 0.0
+        for step in range(CENTROID_STEPS):
+            mass = sx = sy = 0.0
+            for dy in range(-radius, radius + 1):
+                for dx in range(-radius, radius + 1):
+                    if dx * dx + dy * dy <= reach2:
+                        w = max(band[cy + dy, cx + dx], 0.0)
+                        mass += w
+                        sx += w * dx
+                        sy += w * dy
+            off_x = sx / mass if mass > 0.0 else 0.0
+            off_y = sy / mass if mass > 0.0 else 0.0
+            step_x = 1 if off_x > SHIFT_PX else (-1 if off_x < -SHIFT_PX else 0)
+            step_y = 1 if off_y > SHIFT_PX else (-1 if off_y < -SHIFT_PX else 0)
+            moved_x = min(max(cx + step_x, radius), width - 1 - radius)
+            moved_y = min(max(cy + step_y, radius), height - 1 - radius)
+            if (moved_x == cx and moved_y == cy) or step == CENTROID_STEPS - 1:
+                break
+            cx, cy = moved_x, moved_y
+        mxx = myy = mxy = peak = 0.0
+        for dy in range(-radius, radius + 1):
+            for dx in range(-radius, radius + 1):
+                if dx * dx + dy * dy <= reach2:
+                    w = max(band[cy + dy, cx + dx], 0.0)
+                    rx = dx - off_x
+                    ry = dy - off_y
+                    mxx += w * rx * rx
+                    myy += w * ry * ry
+                    mxy += w * rx * ry
+                    peak = max(peak, w)
+        total = mass if mass > 0.0 else 1.0
+        second = (mxx + myy) / total
+        rows[n, 0] = cx + off_x
+        rows[n, 1] = cy + off_y
+        rows[n, 2] = mass
+        rows[n, 3] = math.sqrt(second)
+        rows[n, 4] = math.sqrt((mxx - myy) ** 2 + 4.0 * mxy * mxy) / total / second if second > 0.0 else 0.0
+        rows[n, 5] = peak
+
+
+def centroids(band: np.ndarray, x: np.ndarray, y: np.ndarray, radius: int) -> np.ndarray:
+    """Rows (x, y, mass, size, ecc, signal) of the spots whose candidates are at integer (x, y), at least
+    ``radius`` inside the frame (module docstring): the centroid of the band-passed brightness (clipped at 0) under
+    the disk of radius r about the pixel it settles on (moved a pixel towards the centroid while it is more than
+    :data:`SHIFT_PX` off, at most :data:`CENTROID_STEPS` times); mass, that brightness's sum; size, its radius of
+    gyration about the centroid; ecc, the eccentricity of its second moments; signal, its peak."""
+    rows = np.empty((len(x), 6))
+    band = np.ascontiguousarray(band, dtype=np.float32)
+    _centroid_rows(band, np.asarray(x, np.int64), np.asarray(y, np.int64), int(radius), rows)
+    return rows
 
 
 def otsu_split(values: np.ndarray) -> float:

@@ -11,8 +11,9 @@ every table smaller (:data:`QUICK` against :data:`FULL`). The stages:
   (the anchor), each effect's cost, and supersampling's cost against its accuracy;
 * **detect** — decode and locate end to end on rendered movies with known truth (the paper window with the disk,
   specular and back-lit looks, and a wide view of ≈ 5000 spheres), every method against the bare decode and against
-  ``trackpy.locate`` on the same frames, with recall, precision and σ / CRLB (robust and RMS); and the default's and
-  trackpy's accuracy at three φ and three noise levels;
+  ``trackpy.locate`` on the same frames, with recall, precision and σ / CRLB (robust and RMS); the default's and
+  trackpy's accuracy at three φ and three noise levels; small blurred spots rendered against their truth, and the
+  real bulk-water colloid frames against trackpy's walkthrough answer;
 * **link** — the tracker against ``trackpy.link`` on true trajectories with noise (a linker scored alone, not for a
   detector's misses), its knobs against correct links, and its cost from 500 to 50 000 spheres a frame;
 * **metrics** — every per-frame measure against freud's Voronoi, ψ6 and g(r) on the same frames, and the movie's
@@ -911,7 +912,8 @@ SPOT_TRACKPY_MINMASS = (0.0, 0.05, 0.1, 0.2, 0.4)
 
 def bench_spots(repeats: int, frames: int, folder: Path, trackpy: Any) -> Table:
     """The default, given nothing, on rendered spots (:data:`SPOT_LOOK`, φ = 0.72), against trackpy tuned on the
-    truth of the first two frames (:data:`SPOT_TRACKPY_DIAMETERS`: the best recall × precision, then RMS error)."""
+    truth of the first two frames (:data:`SPOT_TRACKPY_DIAMETERS` × :data:`SPOT_TRACKPY_MINMASS`: the best recall ×
+    precision, then RMS error)."""
     scene, truth, path = bench_movie(("particles.phi=0.72", *SPOT_LOOK), frames, folder)
     width, height = scene.camera.sensor_px
     plan = plan_detection(path, look_check=False)

@@ -16,11 +16,11 @@ light). The method:
   two classes, the texture's maxima and the spots; the threshold between them is Otsu's (N. Otsu, IEEE Trans. Syst.
   Man Cybern. 9, 62 (1979)) on the logarithm of the masses, measured on the first frame and kept for the movie.
 
-The first frame also tells the spots' size and which way their contrast runs (:func:`measure_spots`): r is the
-fixed point of r = 2 R_g, R_g the spots' median radius of gyration under the mask of radius r (≈ 2.7 σ for a Gaussian
-spot of σ); the spots are dark when the inverted frame's two classes stand further apart (the bright halo of a
-dark particle in bright-field light is a weaker spot of the other sign). The method's D is the mask's diameter
-2r + 1, trackpy's ``diameter``.
+The first frame also tells the spots' size and which way their contrast runs (:func:`measure_spots`): r is the fixed
+point of r = 2 R_g, R_g the spots' median radius of gyration in the band-passed frame under the mask of radius r (4 px
+for Gaussian spots of σ = 2 px, 5 px for the bulk-water colloids of trackpy's walkthrough); the spots are dark when the
+inverted frame's two classes stand further apart (the bright halo of a dark particle in bright-field light is a weaker
+spot of the other sign). The method's D is the mask's diameter 2r + 1, trackpy's ``diameter``.
 
 ``ep`` is the first-order propagation of white pixel noise σ (:func:`clipped_step_noise`) through the band-pass
 and the centroid with the mask held fixed, σ ‖h ⋆ (x m)‖ / mass (:func:`centroid_gain`).
@@ -57,7 +57,7 @@ MAX_ECCENTRICITY = 0.4
 movie's blobs: 0.6)."""
 MIN_CLASS_RATIO = 5.0
 """A frame shows spots when the median mass of the candidates above the threshold is at least this many times that
-of those below it (the spots of the bulk-water colloid frames: 13; pure noise and a bubble movie: under 3)."""
+of those below it (the bulk-water colloid frames: 13–14; rendered Gaussian spots: over 100; pure noise: about 1)."""
 MIN_SPOTS = 10
 HISTOGRAM_BINS = 128
 CLIP_SIGMAS = 3.0
@@ -67,8 +67,8 @@ CLIP_ROUNDS = 5
 def clipped_step_noise(frame: np.ndarray) -> float:
     """The frame's pixel noise σ from the differences of neighbouring pixels along rows, σ = s / √2: s their
     standard deviation within :data:`CLIP_SIGMAS` s of their median, iterated (the spots' edges are few). The median
-    absolute deviation of :func:`pipeline.detect.look.pixel_noise` is 0 for a frame quantized so finely against its
-    noise that most neighbours are equal, as microscope frames of 8 bits often are; this stays finite."""
+    absolute deviation of :func:`pipeline.detect.look.pixel_noise` is 0 for a frame whose noise is under its
+    quantization step, so that most neighbours are equal, as 8-bit microscope frames often are; this stays finite."""
     steps = np.diff(np.asarray(frame, dtype=np.float32), axis=1).ravel()
     if not steps.size:
         return math.nan

@@ -922,6 +922,7 @@ def bench_spots(repeats: int, frames: int, folder: Path, trackpy: Any) -> Table:
     diameter = scene.diameter_px
     with open_movie(path, Selection(stop=2)) as movie:
         first = [frame for _, frame in movie]
+    shown = truth[truth.frame < len(first)]
     best, best_score = None, None
     for size in SPOT_TRACKPY_DIAMETERS:
         top = float(np.percentile(trackpy.locate(first[0], size).mass, 90))
@@ -931,22 +932,19 @@ def bench_spots(repeats: int, frames: int, folder: Path, trackpy: Any) -> Table:
                 [trackpy.locate(f, **settings)[["x", "y"]].assign(frame=index) for index, f in enumerate(first)],
                 ignore_index=True,
             )
-            shown = truth[truth.frame < 2]
             result = figures(match(found, shown, diameter, (height, width)), diameter, (height, width))
             score = (round(result["recall"] * result["precision"], 4), -result.get("sigma_over_crlb_rms_x", np.inf))
             if best_score is None or score > best_score:
                 best, best_score = settings, score
     assert best is not None
     cores = default_workers()
+
+    def default(frame: np.ndarray) -> np.ndarray:
+        return plan.locator.locate_array(prepare(frame))
+
     methods = {
-        f"grainpipe default ({plan.config.method}), {cores} threads": (
-            lambda frame: plan.locator.locate_array(prepare(frame)),
-            cores,
-        ),
-        f"grainpipe default ({plan.config.method}), 1 thread": (
-            lambda frame: plan.locator.locate_array(prepare(frame)),
-            1,
-        ),
+        f"grainpipe default ({plan.config.method}), {cores} threads": (default, cores),
+        f"grainpipe default ({plan.config.method}), 1 thread": (default, 1),
         "trackpy.locate, 1 process": (lambda frame: trackpy.locate(frame, **best)[["x", "y"]].to_numpy(), 1),
     }
     rates: dict[str, list[float]] = {}

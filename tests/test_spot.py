@@ -54,7 +54,7 @@ def spot_movie(tmp_path_factory):
 @pytest.mark.parametrize("polarity", ["bright", "dark"])
 def test_the_default_finds_every_rendered_spot_near_the_bound(spot_movie, polarity):
     """The default, given nothing, turns to the spot method, tells the polarity, and finds every spot at σ within
-    1.5 × the CRLB (robust and RMS; 1.2–1.3 here)."""
+    1.5 × the CRLB (robust and RMS; 1.27–1.33 here)."""
     paths, spheres, bounds = spot_movie
     found = detect_movie(paths[polarity], fps=840.0)
     assert found.config.method == "spot" and found.attrs["polarity"] == polarity

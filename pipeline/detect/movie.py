@@ -29,7 +29,7 @@ from pipeline.detect.locator import COLUMNS, Locator
 from pipeline.detect.look import look_note, method_for_look
 from pipeline.detect.methods import make_locator
 from pipeline.detect.quality import SATURATED_NOTE, Quality, assess, too_dim, too_saturated, unsaturated
-from pipeline.detect.spot import MIN_RADIUS_PX, SpotLocator, measure_spots
+from pipeline.detect.spot import SpotLocator, clipped_step_noise, mask_radius, measure_spots
 from pipeline.errors import InputError
 from pipeline.parallel import ordered_map
 from pipeline.readers import MappedMovie, MovieBroken, MovieReader, Selection, movie_of
@@ -387,7 +387,7 @@ def _spots(
     """
     start = reader.selection.start
     dark = None if config.polarity == "auto" else config.polarity == "dark"
-    radius = max(MIN_RADIUS_PX, int((config.diameter_px - 1) // 2)) if config.diameter_px else None
+    radius = mask_radius(config.diameter_px) if config.diameter_px else None
     try:
         look = measure_spots(as_read, radius, dark)
     except ValueError as error:
@@ -400,7 +400,7 @@ def _spots(
         config = dataclasses.replace(config, diameter_px=look.diameter_px)
     config = dataclasses.replace(config, method="spot")
     first = appearance.prepare(as_read)
-    locator = SpotLocator(config, look.min_mass)
+    locator = SpotLocator(config, look.min_mass, clipped_step_noise(first))
     quality = assess(first, locator.locate_array(first), config, judge_model=False, valid=unsaturated(as_read))
     if instead is not None:
         notes.append(

@@ -22,8 +22,9 @@ for Gaussian spots of σ = 2 px, 5 px for the bulk-water colloids of trackpy's w
 inverted frame's two classes stand further apart (the bright halo of a dark particle in bright-field light is a weaker
 spot of the other sign). The method's D is the mask's diameter 2r + 1, trackpy's ``diameter``.
 
-``ep`` is the first-order propagation of white pixel noise σ (:func:`clipped_step_noise`) through the band-pass
-and the centroid with the mask held fixed, σ ‖h ⋆ (x m)‖ / mass (:func:`centroid_gain`).
+``ep`` is the first-order propagation of white pixel noise σ (:func:`clipped_step_noise`, measured on the first
+frame and kept for the movie) through the band-pass and the centroid with the mask held fixed, σ ‖h ⋆ (x m)‖ / mass
+(:func:`centroid_gain`).
 
 Units: pixels, origin at the centre of pixel (0, 0), x to the right, y down; levels in the frame's digital numbers.
 """
@@ -97,14 +98,16 @@ def centroid_gain(radius: int) -> float:
     ∂(M c)/∂I_q = Σ_p x_p m_p h(p − q)); taken at a centroid in the mask's middle with every pixel of the mask
     weighted."""
     mask, dx, _ = _mask(radius)
-    margin = radius + 4 * math.ceil(NOISE_LENGTH_PX) + 1
+    # h is symmetric, so h ⋆ (x m) is the band-passed ramp; the zeros around it hold the box's and the Gaussian's reach.
+    margin = 2 * radius + 4 * math.ceil(NOISE_LENGTH_PX) + 1
     ramp = np.zeros((2 * margin + 1, 2 * margin + 1), np.float32)
     ramp[margin - radius : margin + radius + 1, margin - radius : margin + radius + 1] = dx * mask
-    # h is symmetric, so h ⋆ (x m) is the band-passed ramp (edges zero-padded: the ramp lies well inside).
-    image = np.asarray(ramp, dtype=np.float32)
-    smooth = cv2.GaussianBlur(image, (0, 0), NOISE_LENGTH_PX, borderType=cv2.BORDER_CONSTANT)
-    box = cv2.blur(image, (2 * radius + 1, 2 * radius + 1), borderType=cv2.BORDER_CONSTANT)
-    return float(np.sqrt(np.sum((smooth - box).astype(np.float64) ** 2)))
+    return float(np.sqrt(np.sum(bandpass(ramp, radius).astype(np.float64) ** 2)))
+
+
+def mask_radius(diameter_px: float) -> int:
+    """The centroid mask's radius r for the method's D = 2r + 1 (px), at least :data:`MIN_RADIUS_PX`."""
+    return max(MIN_RADIUS_PX, int((diameter_px - 1) // 2))
 
 
 def candidates(band: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
@@ -245,10 +248,11 @@ def measure_spots(frame: np.ndarray, radius: int | None = None, dark: bool | Non
     for polarity in (False, True) if dark is None else (dark,):
         signed = -image if polarity else image
         size = radius if radius is not None else START_RADIUS_PX
-        settled, tried = radius is not None, []
+        settled, tried, classes = radius is not None, [], {}
         while not settled and len(tried) < SIZE_ROUNDS:
             tried.append(size)
-            rows, threshold, _ = _classes(bandpass(signed, size), size)
+            classes[size] = _classes(bandpass(signed, size), size)
+            rows, threshold, _ = classes[size]
             spots = rows[rows[:, 2] > threshold]
             if len(spots) < MIN_SPOTS:
                 break
@@ -261,7 +265,7 @@ def measure_spots(frame: np.ndarray, radius: int | None = None, dark: bool | Non
                 "spots"
             )
             continue
-        rows, threshold, ratio = _classes(bandpass(signed, size), size)
+        rows, threshold, ratio = classes[size] if size in classes else _classes(bandpass(signed, size), size)
         spots = rows[rows[:, 2] > threshold]
         if len(spots) < MIN_SPOTS or ratio < MIN_CLASS_RATIO:
             problems.append(
@@ -291,17 +295,19 @@ class SpotLocator(Locator):
         The detection parameters; D is the centroid mask's diameter 2r + 1 (px).
     min_mass
         The mass a spot must exceed (the band-passed frame's levels times px²).
+    noise
+        The movie's pixel noise σ (:func:`clipped_step_noise` of its first frame), which ``ep`` propagates.
     """
 
-    def __init__(self, config: DetectConfig, min_mass: float) -> None:
+    def __init__(self, config: DetectConfig, min_mass: float, noise: float) -> None:
         super().__init__(config)
-        self.radius = max(MIN_RADIUS_PX, int((config.diameter_px - 1) // 2))
+        self.radius = mask_radius(config.diameter_px)
         self.min_mass = float(min_mass)
-        self.gain = centroid_gain(self.radius)
+        self.ep_per_mass = float(noise) * centroid_gain(self.radius)
 
     @classmethod
     def measured_on(cls, first_frame: np.ndarray | None, config: DetectConfig) -> SpotLocator:
-        """The spot method with the mass threshold measured on ``first_frame`` for the mask of D.
+        """The spot method with the mass threshold and the pixel noise measured on ``first_frame`` for the mask of D.
 
         Raises
         ------
@@ -310,8 +316,8 @@ class SpotLocator(Locator):
         """
         if first_frame is None:
             raise ValueError("the spot method measures its threshold on the first frame; none was given")
-        radius = max(MIN_RADIUS_PX, int((config.diameter_px - 1) // 2))
-        return cls(config, measure_spots(first_frame, radius=radius, dark=False).min_mass)
+        look = measure_spots(first_frame, radius=mask_radius(config.diameter_px), dark=False)
+        return cls(config, look.min_mass, clipped_step_noise(first_frame))
 
     def locate_array(self, frame: np.ndarray) -> np.ndarray:
         """Every spot of one grey frame as rows (x, y, mass, size, ecc, signal, ep); all finite."""
@@ -320,7 +326,7 @@ class SpotLocator(Locator):
         rows = rows[rows[:, 2] > self.min_mass]
         if not len(rows):
             return np.zeros((0, DETECTION_COLUMNS))
-        ep = clipped_step_noise(frame) * self.gain / rows[:, 2]
+        ep = self.ep_per_mass / rows[:, 2]
         rows = np.column_stack([rows, ep])
         keep = np.ones(len(rows), dtype=np.bool_)
         x, y = np.ascontiguousarray(rows[:, 0]), np.ascontiguousarray(rows[:, 1])

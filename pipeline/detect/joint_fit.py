@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 
 from pipeline.compiled import FASTMATH
 from pipeline.detect.config import DetectConfig
-from pipeline.detect.frame_ops import drop_duplicates, levels, moments, peaks
+from pipeline.detect.frame_ops import drop_duplicates, levels, moments, peaks, saturation
 from pipeline.detect.locator import DETECTION_COLUMNS, Locator
 from pipeline.particle_model import TAIL, Look, build_templates, composite, lerp, phase_of, row_spans
 
@@ -40,10 +40,17 @@ MISSING_GAIN = 0.02
 on the plate would (:meth:`JointFitLocator.missing`): a cap whose centre lies 0.9 R beyond the frame's edge shows
 about that much. Caps left out pull their neighbours' fits and so bias the estimate of D low."""
 
+CAP_SIGNIFICANCE = 100.0
+"""In a saturated frame, a start for a sphere beyond the frame's edge must remove at least this many times the
+squared pixel noise (:meth:`JointFitLocator.missing`)."""
+
 
 @numba.njit(nogil=True, cache=True, fastmath=FASTMATH)
-def _gauss_newton(residual, plate, xs, ys, amps, dadx, dady, alpha, phases, centre, spans):  # pragma: no cover
-    """One Gauss–Newton step (Δx, Δy, ΔA) per sphere on the shared residual, and the fit's variances of x and y.
+def _gauss_newton(
+    residual, used, plate, xs, ys, amps, free_amps, dadx, dady, alpha, phases, centre, spans
+):  # pragma: no cover
+    """One Gauss–Newton step (Δx, Δy, ΔA) per sphere on the shared residual, over the pixels ``used`` (all but the
+    clipped ones the model already puts at or above their level), and the fit's variances of x and y.
 
     Model of sphere n's pixels: μ = B (1 − α) + A α, so ∂μ/∂x = (A − B) ∂α/∂x, ∂μ/∂A = α.
     """
@@ -72,6 +79,8 @@ def _gauss_newton(residual, plate, xs, ys, amps, dadx, dady, alpha, phases, cent
                 continue
             for col in range(max(spans[row, 0], -left), min(spans[row, 1], width - left)):
                 x = left + col
+                if not used[y, x]:
+                    continue
                 jx = contrast * lerp(dadx, 0, b, a, row, col, w00, w01, w10, w11)
                 jy = contrast * lerp(dady, 0, b, a, row, col, w00, w01, w10, w11)
                 ja = lerp(alpha, 0, b, a, row, col, w00, w01, w10, w11)
@@ -90,14 +99,19 @@ def _gauss_newton(residual, plate, xs, ys, amps, dadx, dady, alpha, phases, cent
         m[1, 0] = m[0, 1]
         m[2, 0] = m[0, 2]
         m[2, 1] = m[1, 2]
-        if pixels <= 3:
+        unknowns = 3 if free_amps[n] else 2
+        if pixels <= unknowns:
             continue
+        if not free_amps[n]:
+            m[2, 2] = 1.0
+            m[0, 2] = m[1, 2] = m[2, 0] = m[2, 1] = 0.0
+            v[2] = 0.0
         determinant = np.linalg.det(m)
         if not determinant > 1e-12 * (m[0, 0] * m[1, 1] * m[2, 2] + 1e-300):
             continue
         inverse = np.linalg.inv(m)
         steps[n] = inverse @ v
-        noise = squares / (pixels - 3)
+        noise = squares / (pixels - unknowns)
         variances[n, 0] = noise * inverse[0, 0]
         variances[n, 1] = noise * inverse[1, 1]
     return steps, variances
@@ -132,6 +146,7 @@ class JointFitLocator(Locator):
         self.spans = row_spans(np.abs(alpha) > tail)
         radius = max(1, round(config.separation_diameters * config.diameter_px / 2.0))
         self.peak_kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+        self.template_power = float(np.sum(self.templates.alpha[0, 0].astype(np.float64) ** 2))
 
     def candidates(self, image: np.ndarray, level: float, contrast: float) -> tuple[np.ndarray, np.ndarray]:
         """Sub-pixel starting centres (x, y) of bright blobs in a float32 image: local maxima of the smoothed image
@@ -143,7 +158,14 @@ class JointFitLocator(Locator):
         return peaks(smooth, dilated, level + self.config.threshold * contrast, separation, 1)
 
     def missing(
-        self, image: np.ndarray, plate: float, top: float, xs: np.ndarray, ys: np.ndarray, amps: np.ndarray
+        self,
+        image: np.ndarray,
+        clipped: np.ndarray | None,
+        plate: float,
+        top: float,
+        xs: np.ndarray,
+        ys: np.ndarray,
+        amps: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Starts (x, y) for the spheres the fitted model of ``image`` still lacks, centres beyond the frame's edge
         included.
@@ -156,30 +178,52 @@ class JointFitLocator(Locator):
         hidden by a nearer one out of the plane, one that shares a single candidate with an overlapping neighbour
         (whose fit then sits between them), a cap of one beyond the frame's edge. A start next to a sphere the model
         has already explains little and falls below the bound; one within R/2 of a fitted centre is that sphere's own
-        misfit (the wider edge of a saturated disk) and is left out."""
-        kernel = np.ascontiguousarray(self.templates.alpha[0, 0], dtype=np.float32)
-        pad = self.templates.centre
+        misfit (the wider edge of a saturated disk) and is left out.
+
+        In a frame with ``clipped`` pixels (censored, :meth:`_fit`) a cap beyond the edge shows only its unclipped
+        rim: a second map, for spheres of the fitted spheres' median peak, adds the starts beyond the edge that
+        remove at least :data:`CAP_SIGNIFICANCE` times the pixel noise's variance."""
         model = self.model(image.shape, plate, xs, ys, amps)
-        change = np.maximum(np.float32(top) - model, 0.0)
-        weighted = cv2.copyMakeBorder(change * (image - model), pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0.0)
-        squared = cv2.copyMakeBorder(change * change, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0.0)
-        numerator = cv2.filter2D(weighted, cv2.CV_32F, kernel, borderType=cv2.BORDER_CONSTANT)
-        denominator = cv2.filter2D(squared, cv2.CV_32F, kernel * kernel, borderType=cv2.BORDER_CONSTANT)
-        full = (top - plate) ** 2 * float(np.sum(kernel.astype(np.float64) ** 2))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            scale = numerator / denominator
-            gain = np.where((scale > 0.5) & (scale < 1.5), numerator * scale, 0.0).astype(np.float32)
-        separation = self.config.separation_diameters * self.config.diameter_px
-        found_x, found_y = peaks(gain, cv2.dilate(gain, self.peak_kernel), MISSING_GAIN * full, separation, 1)
-        if len(found_x) == 0:
-            return np.zeros(0), np.zeros(0)
-        starts = np.column_stack([found_x, found_y]) - pad
-        if len(xs):
+        if clipped is not None:  # a clipped pixel the model reaches is explained (censored, :meth:`_fit`)
+            model = np.where(clipped, np.minimum(model, image), model)
+        full = (top - plate) ** 2 * self.template_power
+        starts = self._gain_peaks(image, model, top, MISSING_GAIN * full)
+        if clipped is not None and clipped.any() and len(amps) and (~clipped).any():
+            # Caps beyond the edge as bright as the spheres fitted (the clip hides how bright that is); their light
+            # on the frame is a sliver a few pixels wide, far below a whole sphere's but many times the noise's.
+            # The noise variance is the median squared residual of the unclipped pixels over χ²₁'s median, 0.455.
+            noise = float(np.median((image - model)[~clipped] ** 2)) / 0.455
+            beyond = self._gain_peaks(image, model, float(np.median(amps)), CAP_SIGNIFICANCE * noise)
+            height, width = image.shape
+            outside = (beyond[:, 0] < 0) | (beyond[:, 1] < 0) | (beyond[:, 0] > width - 1) | (beyond[:, 1] > height - 1)
+            beyond = beyond[outside]
+            if len(beyond) and len(starts):  # a cap the first map found already
+                separation = self.config.separation_diameters * self.config.diameter_px
+                taken = cKDTree(starts).query(beyond, distance_upper_bound=separation)[0]
+                beyond = beyond[~np.isfinite(taken)]
+            starts = np.concatenate([starts, beyond])
+        if len(starts) and len(xs):
             reach = 0.25 * self.config.diameter_px
             starts = starts[
                 ~np.isfinite(cKDTree(np.column_stack([xs, ys])).query(starts, distance_upper_bound=reach)[0])
             ]
         return starts[:, 0], starts[:, 1]
+
+    def _gain_peaks(self, image: np.ndarray, model: np.ndarray, peak: float, least: float) -> np.ndarray:
+        """The starts (x, y) of :meth:`missing` for spheres of ``peak`` whose gain is at least ``least``."""
+        kernel = np.ascontiguousarray(self.templates.alpha[0, 0], dtype=np.float32)
+        pad = self.templates.centre
+        change = np.maximum(np.float32(peak) - model, 0.0)
+        weighted = cv2.copyMakeBorder(change * (image - model), pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0.0)
+        squared = cv2.copyMakeBorder(change * change, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0.0)
+        numerator = cv2.filter2D(weighted, cv2.CV_32F, kernel, borderType=cv2.BORDER_CONSTANT)
+        denominator = cv2.filter2D(squared, cv2.CV_32F, kernel * kernel, borderType=cv2.BORDER_CONSTANT)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scale = numerator / denominator
+            gain = np.where((scale > 0.5) & (scale < 1.5), numerator * scale, 0.0).astype(np.float32)
+        separation = self.config.separation_diameters * self.config.diameter_px
+        found_x, found_y = peaks(gain, cv2.dilate(gain, self.peak_kernel), least, separation, 1)
+        return np.column_stack([found_x, found_y]).reshape(-1, 2) - pad
 
     def model(
         self, shape: tuple[int, int], plate: float, xs: np.ndarray, ys: np.ndarray, amps: np.ndarray
@@ -203,7 +247,15 @@ class JointFitLocator(Locator):
         return image
 
     def _fit(
-        self, image: np.ndarray, plate: float, xs: np.ndarray, ys: np.ndarray, amps: np.ndarray, iterations: int
+        self,
+        image: np.ndarray,
+        clipped: np.ndarray | None,
+        plate: float,
+        xs: np.ndarray,
+        ys: np.ndarray,
+        amps: np.ndarray,
+        iterations: int,
+        free: np.ndarray | None = None,
     ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Block-Jacobi Gauss–Newton steps of every sphere against the whole frame's model, at most ``iterations``,
         until the largest step of a centre is below ``tolerance_px``.
@@ -211,21 +263,35 @@ class JointFitLocator(Locator):
         Each step first refits the plate level B by linear least squares: the model is μ = B T + S, with T the
         plate's transmittance Π(1 − α) and S the spheres' light, so B = Σ T (I − S) / Σ T². A percentile is a
         poor plate level in a dense packing, where the plate shows only in small gaps.
+
+        A ``clipped`` pixel (the sensor saturated there) says only that the light was at least its value: it is
+        censored (Tobit's model; J. Tobin, Econometrica 26, 24 (1958)). Where the model puts it at or above that
+        value it agrees and carries no information, so it is left out; where the model puts it below, it pulls the
+        model up like any other residual. Without this a saturated sphere's flat top drags its peak down to the clip
+        and its modelled edge off the pixels that still see it. The peaks of the spheres not ``free`` (None: all
+        are) stay as given.
         """
         variances = np.full((len(xs), 2), np.inf)
+        used = np.ones(image.shape, dtype=np.bool_)
+        if free is None:
+            free = np.ones(len(xs), dtype=np.bool_)
         for _ in range(iterations):
             spheres = self.model(image.shape, 0.0, xs, ys, amps)
             transmittance = self.model(image.shape, 1.0, xs, ys, np.zeros_like(amps))
-            weight = float(np.sum(transmittance * transmittance, dtype=np.float64))
+            if clipped is not None:
+                np.logical_not(clipped & (spheres + plate * transmittance >= image), out=used)
+            weight = float(np.sum(transmittance * transmittance, where=used, dtype=np.float64))
             if weight > 1.0:
-                plate = float(np.sum(transmittance * (image - spheres), dtype=np.float64) / weight)
+                plate = float(np.sum(transmittance * (image - spheres), where=used, dtype=np.float64) / weight)
             residual = image - spheres - plate * transmittance
             steps, variances = _gauss_newton(
                 residual,
+                used,
                 plate,
                 xs,
                 ys,
                 amps,
+                free,
                 self.dadx,
                 self.dady,
                 self.alpha,
@@ -240,8 +306,11 @@ class JointFitLocator(Locator):
                 break
         return plate, xs, ys, amps, variances
 
-    def _fit_frame(self, frame: np.ndarray) -> tuple | None:
-        """The fitted frame: (image, plate, x, y, peak, variances) of the spheres kept, or None without any."""
+    def _fit_frame(self, frame: np.ndarray, clipped: np.ndarray | None) -> tuple | None:
+        """The fitted frame: (image, plate, x, y, peak, variances) of the spheres kept, or None without any; the
+        ``clipped`` pixels (None: none) are censored (:meth:`_fit`). A cap beyond the edge of a clipped frame keeps
+        the fitted spheres' median peak: its own is hidden by the clip, and left free it trades against the cap's
+        position."""
         image = np.ascontiguousarray(frame, dtype=np.float32)
         plate, top = levels(image)
         if not top > plate:  # a uniform frame holds no sphere
@@ -252,13 +321,22 @@ class JointFitLocator(Locator):
         amps = np.full(len(xs), top, dtype=np.float64)
         start_x, start_y = xs.copy(), ys.copy()
         first = max(1, self.config.iterations // 2)
-        plate, xs, ys, amps, variances = self._fit(image, plate, xs, ys, amps, first)
-        extra_x, extra_y = self.missing(image, plate, top, xs, ys, amps)
+        plate, xs, ys, amps, variances = self._fit(image, clipped, plate, xs, ys, amps, first)
+        extra_x, extra_y = self.missing(image, clipped, plate, top, xs, ys, amps)
+        free = np.ones(len(xs) + len(extra_x), dtype=np.bool_)
         if len(extra_x):
             xs, ys = np.concatenate([xs, extra_x]), np.concatenate([ys, extra_y])
-            amps = np.concatenate([amps, np.full(len(extra_x), top)])
+            cap_peak = top
+            if clipped is not None and clipped.any():
+                height, width = image.shape
+                beyond = (extra_x < 0) | (extra_y < 0) | (extra_x > width - 1) | (extra_y > height - 1)
+                free[len(free) - len(extra_x) :] = ~beyond
+                cap_peak = np.where(beyond, float(np.median(amps)), top)
+            amps = np.concatenate([amps, np.broadcast_to(cap_peak, extra_x.shape)])
             start_x, start_y = np.concatenate([start_x, extra_x]), np.concatenate([start_y, extra_y])
-        plate, xs, ys, amps, variances = self._fit(image, plate, xs, ys, amps, max(1, self.config.iterations - first))
+        plate, xs, ys, amps, variances = self._fit(
+            image, clipped, plate, xs, ys, amps, max(1, self.config.iterations - first), free
+        )
         limit = 0.5 * self.config.diameter_px
         moved = np.hypot(xs - start_x, ys - start_y)
         good = np.isfinite(xs) & np.isfinite(ys) & (moved < limit) & (amps > plate)
@@ -269,7 +347,8 @@ class JointFitLocator(Locator):
 
     def locate_array(self, frame: np.ndarray) -> np.ndarray:
         """Every sphere of one frame as rows in the order of :data:`pipeline.detect.locator.COLUMNS`; all finite."""
-        fitted = self._fit_frame(frame)
+        top = saturation(frame.dtype)
+        fitted = self._fit_frame(frame, frame >= top if np.isfinite(top) else None)
         if fitted is None:
             return np.zeros((0, DETECTION_COLUMNS))
         image, plate, xs, ys, amps, variances = fitted
@@ -281,8 +360,8 @@ class JointFitLocator(Locator):
 
     def misfit(self, frame: np.ndarray, valid: np.ndarray | None = None) -> float:
         """Mean squared residual of the fitted model over the frame, or over its ``valid`` pixels (digital numbers
-        squared); inf without spheres."""
-        fitted = self._fit_frame(frame)
+        squared; the others, where the sensor saturated, are censored in the fit); inf without spheres."""
+        fitted = self._fit_frame(frame, None if valid is None else ~valid)
         if fitted is None or not len(fitted[2]):
             return float("inf")
         image, plate, xs, ys, amps, _ = fitted

@@ -14,7 +14,10 @@ from pipeline.cli import main
 from pipeline.config import build, read_toml
 from pipeline.detect import COLUMNS, DetectConfig, estimate_diameter, estimated_diameter, make_locator
 from pipeline.detect.frame_ops import levels
+from pipeline.detect.movie import detect_movie
+from pipeline.readers import ArrayMovie
 from pipeline.store import open_run
+from synthetic.bench import hard_scene
 from synthetic.render import Camera, FrameInput, frame_inputs
 from synthetic.simulate import simulate
 from synthetic.validate import figures, match
@@ -178,6 +181,23 @@ def test_one_sphere_is_found_where_it_is_in_8_bit_16_bit_and_saturated_frames(re
     assert abs(table.x[0] - 200.3) < 0.02 and abs(table.y[0] - 150.7) < 0.02, (label, table)
 
 
+def test_an_overexposed_movie_with_d_given_is_fitted_with_its_clipped_pixels_censored():
+    # configs/scenes/hard/overexposed.toml: φ = 0.80, a sphere's peak three times the 8-bit range, 87 % of the
+    # pixels at 255. Its plate (an even 40 DN) and light cannot be read between spheres whose clipped edges meet: the
+    # frames are fitted as read, by the whole frame's model, which censors the clipped pixels. Fitted as data, the
+    # clipped tops put the errors at 24 (robust) and 28 (RMS) times the bound; the rest of the RMS is the spheres
+    # beside the caps beyond the frame's edge (recorded in the bench's hard table, 40 frames).
+    scene, truth, images = hard_scene("overexposed", 3)
+    found = detect_movie(ArrayMovie(images, fps=840.0), diameter_px=scene.diameter_px)
+    topics = [note.topic for note in found.notes]
+    assert found.method == "accurate" and "method" in topics and "saturation" in topics
+    assert "plate" not in topics and "light" not in topics
+    result = figures(match(found.table, truth, scene.diameter_px, images[0].shape), scene.diameter_px, (512, 512))
+    assert result["recall"] == 1.0 and result["precision"] == 1.0, result
+    for axis in ("x", "y"):
+        assert result[f"sigma_over_crlb_robust_{axis}"] < 1.5 and result[f"sigma_over_crlb_rms_{axis}"] < 4.0, result
+
+
 @pytest.mark.parametrize(
     ("method", "separation_d"),
     [(method, 1.0) for method in ALL_METHODS] + [(method, 0.8) for method in METHODS],
@@ -205,7 +225,9 @@ def test_the_accurate_method_starts_the_spheres_its_model_lacks_where_they_are()
     image = _render(FrameInput(xs, ys, np.zeros(3), np.zeros(3), zs), "effects.out_of_plane=true")
     locator = make_locator(config(method="accurate", diameter_px=d))
     plate, top = levels(image.astype(np.float32))
-    found = np.column_stack(locator.missing(image.astype(np.float32), plate, top, xs[:1], ys[:1], np.array([top])))
+    found = np.column_stack(
+        locator.missing(image.astype(np.float32), None, plate, top, xs[:1], ys[:1], np.array([top]))
+    )
     assert len(found) == 2
     assert np.hypot(*(found[np.argmin(found[:, 0])] - [xs[2], ys[2]])) < 2.0
     assert np.hypot(*(found[np.argmax(found[:, 0])] - [xs[1], ys[1]])) < 2.0

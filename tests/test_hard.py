@@ -1,7 +1,7 @@
 """The hard scenes (``configs/scenes/hard/``) through the whole command line as a user runs it — simulate, render,
 ``grainpipe run`` with nothing given — each to the accuracy recorded for it (the bench's ``hard`` table measures the
 same on 40 frames), every table finite; and the dim and overexposed cameras refused in one line that says what to
-do, the overexposed one then run with the D it asks for."""
+do, the overexposed one then run with the D and by the method it names."""
 
 from __future__ import annotations
 
@@ -34,7 +34,11 @@ RECORDED = {
 goal (the bench report's ``hard_best`` table puts each beside the best method's)."""
 REFUSED = {
     "dim": "times it; at least 4 are needed to find every sphere",
-    "overexposed": "pixels are saturated (at 255): the spheres are clipped flat and their gaps closed",
+    "overexposed": (
+        "pixels are saturated (at 255): the spheres are clipped flat and their gaps closed, so D cannot be told from "
+        "them: give --diameter-px D, and the spheres are fitted with the model of the whole frame, which leaves out "
+        "the clipped pixels it explains (--method accurate, chosen for such frames)"
+    ),
 }
 
 
@@ -90,5 +94,6 @@ def test_a_camera_too_dim_or_overexposed_is_refused_in_one_line_that_says_what_t
         given = ["--quiet", "--diameter-px", diameter, *SHORT_MOVIE]
         assert main(["run", str(movie), "-o", str(tmp_path / "run.h5"), *given]) == 0
         result = _scored(tmp_path / "run.h5", truth)
-        assert result["finite"] and result["recall"] >= 0.995 and result["precision"] >= 0.999, result
-        assert result["rms"] <= 20.0, result
+        assert open_run(tmp_path / "run.h5").attrs["detect_method"] == "accurate"
+        assert result["finite"] and result["recall"] >= 0.999 and result["precision"] >= 0.999, result
+        assert result["robust"] <= 1.5 and result["rms"] <= 3.5, result

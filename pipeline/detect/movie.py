@@ -28,7 +28,16 @@ from pipeline.detect.frame_ops import saturation
 from pipeline.detect.locator import COLUMNS, Locator
 from pipeline.detect.look import look_note, method_for_look
 from pipeline.detect.methods import make_locator
-from pipeline.detect.quality import SATURATED_NOTE, Quality, assess, too_dim, too_saturated, unsaturated
+from pipeline.detect.quality import (
+    MAX_SATURATED_ESTIMATE,
+    SATURATED_NOTE,
+    Quality,
+    assess,
+    saturated_share,
+    too_dim,
+    too_saturated,
+    unsaturated,
+)
 from pipeline.detect.spot import SpotLocator, clipped_step_noise, mask_radius, measure_spots
 from pipeline.errors import InputError
 from pipeline.parallel import ordered_map
@@ -338,7 +347,18 @@ def _decide(
         )
         if spotted is not None:
             return _finish(reader, asked.diameter_px == 0, *spotted, as_read, look_check)
-    chosen, share = (config.method, math.nan) if method_given else method_for_look(first, config)
+    clipped_flat = saturated_share(as_read) > MAX_SATURATED_ESTIMATE
+    if clipped_flat and not method_given:
+        config = dataclasses.replace(config, method="accurate")
+        notes.append(
+            Note(
+                "method",
+                f"{saturated_share(as_read):.0%} of frame {start}'s pixels are saturated: the spheres are fitted with "
+                "the model of the whole frame, which censors the clipped pixels and fits the unclipped edges "
+                "(--method accurate)",
+            )
+        )
+    chosen, share = (config.method, math.nan) if method_given or clipped_flat else method_for_look(first, config)
     if chosen != config.method:
         config = dataclasses.replace(config, method=chosen)
         notes.append(
@@ -529,7 +549,11 @@ def _appearance(
                 estimate = estimated_diameter(inverted(frame) if dark else frame, config)
     except ValueError as error:
         raise InputError(reader.path, f"frame {start}: cannot estimate D ({error}); give --diameter-px") from None
-    appearance = decide_appearance(frame, config, dark, estimate[0] if estimate else config.diameter_px)
+    if not dark and saturated_share(frame) > MAX_SATURATED_ESTIMATE:
+        # The plate's level is read between the spheres, where clipped neighbours' edges now meet.
+        appearance = Appearance(False, None)
+    else:
+        appearance = decide_appearance(frame, config, dark, estimate[0] if estimate else config.diameter_px)
     if appearance.dark:
         low, high = np.percentile(appearance.level, [1, 99])
         if config.polarity != "auto":
@@ -571,7 +595,9 @@ def _flat_fielded(
         locator = make_locator(config, first)
     except ValueError as error:
         raise InputError(reader.path, f"frame {start}: {error}") from None
-    light = estimate_illumination(first, locator) if config.flat_field else None
+    # The illumination is read from the spheres' signals, which clipping flattens.
+    clipped_flat = saturated_share(first) > MAX_SATURATED_ESTIMATE
+    light = estimate_illumination(first, locator) if config.flat_field and not clipped_flat else None
     if light is None:
         return locator, None
     if config.method == "profile":

@@ -84,6 +84,12 @@ def unsaturated(frame: np.ndarray) -> np.ndarray | None:
     return np.asarray(frame) < top if math.isfinite(top) else None
 
 
+def saturated_share(frame: np.ndarray) -> float:
+    """The share of a frame's pixels (as read) at the sensor's saturation; 0 for floating-point frames."""
+    valid = unsaturated(frame)
+    return 0.0 if valid is None else float(1.0 - np.mean(valid))
+
+
 def _light_and_noise(frame: np.ndarray) -> tuple[float, float]:
     """The 99.5th minus the 5th percentile of the frame averaged over 5 × 5 pixels
     (:func:`pipeline.detect.frame_ops.levels`; averaging keeps the noise from widening the range), and the pixel
@@ -106,8 +112,7 @@ def too_dim(frame: np.ndarray) -> str | None:
     words; None when they stand out enough (:data:`MIN_LIGHT_CONTRAST`), and for a frame with more than
     :data:`SATURATED_NOTE` of its pixels saturated (light enough; its unclipped pixels are mostly edges, whose steps
     would be taken for noise)."""
-    valid = unsaturated(frame)
-    if valid is not None and 1.0 - np.mean(valid) > SATURATED_NOTE:
+    if saturated_share(frame) > SATURATED_NOTE:
         return None
     light, noise = _light_and_noise(frame)
     contrast = light / noise if noise > 0 else math.inf
@@ -122,16 +127,15 @@ def too_dim(frame: np.ndarray) -> str | None:
 
 def too_saturated(frame: np.ndarray) -> str | None:
     """What stops D from being estimated on a first frame (as read) of which more than
-    :data:`MAX_SATURATED_ESTIMATE` is saturated, in words; None otherwise."""
-    valid = unsaturated(frame)
-    share = 0.0 if valid is None else float(1.0 - np.mean(valid))
+    :data:`MAX_SATURATED_ESTIMATE` is saturated, and the way on, in words; None otherwise."""
+    share = saturated_share(frame)
     if share <= MAX_SATURATED_ESTIMATE:
         return None
     return (
         f"{share:.0%} of the pixels are saturated (at {saturation(frame.dtype):g}): the spheres are clipped flat and "
-        "their gaps closed, so D cannot be told from them, and no method places such spheres near the Cramér–Rao "
-        "bound: shorten the exposure or lower the gain (--diameter-px D fits each sphere's unclipped edge anyway, "
-        "many times less precisely)"
+        "their gaps closed, so D cannot be told from them: give --diameter-px D, and the spheres are fitted with "
+        "the model of the whole frame, which leaves out the clipped pixels it explains (--method accurate, chosen "
+        "for such frames), or shorten the exposure or lower the gain"
     )
 
 

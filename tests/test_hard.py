@@ -97,3 +97,4 @@ def test_a_camera_too_dim_or_overexposed_is_refused_in_one_line_that_says_what_t
         assert open_run(tmp_path / "run.h5").attrs["detect_method"] == "accurate"
         assert result["finite"] and result["recall"] >= 0.999 and result["precision"] >= 0.999, result
         assert result["robust"] <= 1.5 and result["rms"] <= 3.5, result
+        print(name, {key: round(float(result[key]), 4) for key in ("recall", "precision", "robust", "rms")})

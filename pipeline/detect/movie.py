@@ -347,7 +347,8 @@ def _decide(
         )
         if spotted is not None:
             return _finish(reader, asked.diameter_px == 0, *spotted, as_read, look_check)
-    clipped_flat = saturated_share(as_read) > MAX_SATURATED_ESTIMATE
+    # Bright spheres clipped flat, detected as read (:func:`_appearance`): only the whole frame's model censors them.
+    clipped_flat = not appearance.dark and saturated_share(as_read) > MAX_SATURATED_ESTIMATE
     if clipped_flat and not method_given:
         config = dataclasses.replace(config, method="accurate")
         notes.append(

@@ -42,7 +42,8 @@ about that much. Caps left out pull their neighbours' fits and so bias the estim
 
 CAP_SIGNIFICANCE = 100.0
 """In a saturated frame, a start for a sphere beyond the frame's edge must remove at least this many times the
-squared pixel noise (:meth:`JointFitLocator.missing`)."""
+squared pixel noise (:meth:`JointFitLocator.missing`): the unclipped rims of clipped spheres leave residuals of many
+times the noise, and at a bound of 25 caps started on them pulled their neighbours' fits off."""
 
 
 @numba.njit(nogil=True, cache=True, fastmath=FASTMATH)
@@ -50,7 +51,8 @@ def _gauss_newton(
     residual, used, plate, xs, ys, amps, free_amps, dadx, dady, alpha, phases, centre, spans
 ):  # pragma: no cover
     """One Gauss–Newton step (Δx, Δy, ΔA) per sphere on the shared residual, over the pixels ``used`` (all but the
-    clipped ones the model already puts at or above their level), and the fit's variances of x and y.
+    clipped ones the model already puts at or above their level), and the fit's variances of x and y; a sphere
+    whose peak is not free (``free_amps``) takes a step in x and y only.
 
     Model of sphere n's pixels: μ = B (1 − α) + A α, so ∂μ/∂x = (A − B) ∂α/∂x, ∂μ/∂A = α.
     """

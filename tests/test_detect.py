@@ -184,15 +184,16 @@ def test_one_sphere_is_found_where_it_is_in_8_bit_16_bit_and_saturated_frames(re
 def test_an_overexposed_movie_with_d_given_is_fitted_with_its_clipped_pixels_censored():
     # configs/scenes/hard/overexposed.toml: φ = 0.80, a sphere's peak three times the 8-bit range, 87 % of the
     # pixels at 255. Its plate (an even 40 DN) and light cannot be read between spheres whose clipped edges meet: the
-    # frames are fitted as read, by the whole frame's model, which censors the clipped pixels. Fitted as data, the
-    # clipped tops put the errors at 24 (robust) and 28 (RMS) times the bound; the rest of the RMS is the spheres
-    # beside the caps beyond the frame's edge (recorded in the bench's hard table, 40 frames).
+    # frames are fitted as read, by the whole frame's model, which censors the clipped pixels. With the frames
+    # prepared and the clipped pixels fitted as data, the errors were 24 (robust) and 28 (RMS) times the bound; the
+    # rest of the RMS is the spheres beside the caps beyond the frame's edge (the bench's hard table, 40 frames).
     scene, truth, images = hard_scene("overexposed", 3)
     found = detect_movie(ArrayMovie(images, fps=840.0), diameter_px=scene.diameter_px)
     topics = [note.topic for note in found.notes]
     assert found.method == "accurate" and "method" in topics and "saturation" in topics
     assert "plate" not in topics and "light" not in topics
-    result = figures(match(found.table, truth, scene.diameter_px, images[0].shape), scene.diameter_px, (512, 512))
+    shape = images[0].shape
+    result = figures(match(found.table, truth, scene.diameter_px, shape), scene.diameter_px, shape)
     assert result["recall"] == 1.0 and result["precision"] == 1.0, result
     for axis in ("x", "y"):
         assert result[f"sigma_over_crlb_robust_{axis}"] < 1.5 and result[f"sigma_over_crlb_rms_{axis}"] < 4.0, result

@@ -43,7 +43,14 @@ about that much. Caps left out pull their neighbours' fits and so bias the estim
 CAP_SIGNIFICANCE = 100.0
 """In a saturated frame, a start for a sphere beyond the frame's edge must remove at least this many times the
 squared pixel noise (:meth:`JointFitLocator.missing`): the unclipped rims of clipped spheres leave residuals of many
-times the noise, and at a bound of 25 caps started on them pulled their neighbours' fits off."""
+times the noise. On the overexposed hard scene bounds from 25 to 100 give the same accuracy within a few percent; the
+larger starts fewer caps on such residuals."""
+
+
+def _beyond_frame(xs: np.ndarray, ys: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Which centres (px) lie beyond the edge of a frame of ``shape`` (height, width)."""
+    height, width = shape
+    return (xs < 0) | (ys < 0) | (xs > width - 1) | (ys > height - 1)
 
 
 @numba.njit(nogil=True, cache=True, fastmath=FASTMATH)
@@ -196,9 +203,7 @@ class JointFitLocator(Locator):
             # The noise variance is the median squared residual of the unclipped pixels over χ²₁'s median, 0.455.
             noise = float(np.median((image - model)[~clipped] ** 2)) / 0.455
             beyond = self._gain_peaks(image, model, float(np.median(amps)), CAP_SIGNIFICANCE * noise)
-            height, width = image.shape
-            outside = (beyond[:, 0] < 0) | (beyond[:, 1] < 0) | (beyond[:, 0] > width - 1) | (beyond[:, 1] > height - 1)
-            beyond = beyond[outside]
+            beyond = beyond[_beyond_frame(beyond[:, 0], beyond[:, 1], image.shape)]
             if len(beyond) and len(starts):  # a cap the first map found already
                 separation = self.config.separation_diameters * self.config.diameter_px
                 taken = cKDTree(starts).query(beyond, distance_upper_bound=separation)[0]
@@ -330,8 +335,7 @@ class JointFitLocator(Locator):
             xs, ys = np.concatenate([xs, extra_x]), np.concatenate([ys, extra_y])
             cap_peak = top
             if clipped is not None and clipped.any():
-                height, width = image.shape
-                beyond = (extra_x < 0) | (extra_y < 0) | (extra_x > width - 1) | (extra_y > height - 1)
+                beyond = _beyond_frame(extra_x, extra_y, image.shape)
                 free[len(free) - len(extra_x) :] = ~beyond
                 cap_peak = np.where(beyond, float(np.median(amps)), top)
             amps = np.concatenate([amps, np.broadcast_to(cap_peak, extra_x.shape)])

@@ -318,7 +318,8 @@ def _decide(
     if config.method == "spot":
         return _finish(reader, config.diameter_px == 0, *_spots(reader, config, as_read, notes), as_read, look_check)
     asked, noted = config, list(notes)
-    appearance, estimate = _appearance(reader, config, as_read, notes)
+    saturated = saturated_share(as_read)
+    appearance, estimate = _appearance(reader, config, as_read, notes, saturated > MAX_SATURATED_ESTIMATE)
     first = appearance.prepare(as_read)
     estimated = config.diameter_px == 0
     if estimated:
@@ -348,13 +349,13 @@ def _decide(
         if spotted is not None:
             return _finish(reader, asked.diameter_px == 0, *spotted, as_read, look_check)
     # Bright spheres clipped flat, detected as read (:func:`_appearance`): only the whole frame's model censors them.
-    clipped_flat = not appearance.dark and saturated_share(as_read) > MAX_SATURATED_ESTIMATE
+    clipped_flat = not appearance.dark and saturated > MAX_SATURATED_ESTIMATE
     if clipped_flat and not method_given:
         config = dataclasses.replace(config, method="accurate")
         notes.append(
             Note(
                 "method",
-                f"{saturated_share(as_read):.0%} of frame {start}'s pixels are saturated: the spheres are fitted with "
+                f"{saturated:.0%} of frame {start}'s pixels are saturated: the spheres are fitted with "
                 "the model of the whole frame, which censors the clipped pixels and fits the unclipped edges "
                 "(--method accurate)",
             )
@@ -370,7 +371,8 @@ def _decide(
                 f"frame (--method {chosen})",
             )
         )
-    locator, light = _flat_fielded(reader, config, first, notes)
+    # The illumination is read from the spheres' signals, which clipping flattens.
+    locator, light = _flat_fielded(reader, config, first, notes, read_light=not clipped_flat)
     valid = unsaturated(as_read)
     quality = assess(first, locator.locate_array(first), config, judge_model=not method_given, valid=valid)
     if not quality.usable and not method_given:
@@ -533,11 +535,12 @@ def _finish(
 
 
 def _appearance(
-    reader: MovieReader, config: DetectConfig, frame: np.ndarray, notes: list[Note]
+    reader: MovieReader, config: DetectConfig, frame: np.ndarray, notes: list[Note], clipped_flat: bool
 ) -> tuple[Appearance, tuple[float, str] | None]:
     """How the frames are prepared (:mod:`pipeline.detect.appearance`): the polarity as configured or decided from
     ``frame`` (the first frame as read), and the back-light or uneven plate taken out; and D as estimated on the
-    frame of that polarity, where D is not known."""
+    frame of that polarity, where D is not known. Bright spheres ``clipped_flat`` (more than
+    :data:`~pipeline.detect.quality.MAX_SATURATED_ESTIMATE` of the pixels saturated) are left as read."""
     start = reader.selection.start
     estimate = None
     try:
@@ -550,7 +553,7 @@ def _appearance(
                 estimate = estimated_diameter(inverted(frame) if dark else frame, config)
     except ValueError as error:
         raise InputError(reader.path, f"frame {start}: cannot estimate D ({error}); give --diameter-px") from None
-    if not dark and saturated_share(frame) > MAX_SATURATED_ESTIMATE:
+    if not dark and clipped_flat:
         # The plate's level is read between the spheres, where clipped neighbours' edges now meet.
         appearance = Appearance(False, None)
     else:
@@ -587,18 +590,16 @@ def _appearance(
 
 
 def _flat_fielded(
-    reader: MovieReader, config: DetectConfig, first: np.ndarray, notes: list[Note]
+    reader: MovieReader, config: DetectConfig, first: np.ndarray, notes: list[Note], read_light: bool
 ) -> tuple[Locator, np.ndarray | None]:
     """The locator of the method decided, dividing every frame by the illumination where the first frame's spheres
-    show it uneven (``flat_field``), and that illumination (None where it is even)."""
+    show it uneven (``flat_field``, and ``read_light``), and that illumination (None where it is even)."""
     start = reader.selection.start
     try:
         locator = make_locator(config, first)
     except ValueError as error:
         raise InputError(reader.path, f"frame {start}: {error}") from None
-    # The illumination is read from the spheres' signals, which clipping flattens.
-    clipped_flat = saturated_share(first) > MAX_SATURATED_ESTIMATE
-    light = estimate_illumination(first, locator) if config.flat_field and not clipped_flat else None
+    light = estimate_illumination(first, locator) if config.flat_field and read_light else None
     if light is None:
         return locator, None
     if config.method == "profile":

@@ -199,6 +199,23 @@ def test_an_overexposed_movie_with_d_given_is_fitted_with_its_clipped_pixels_cen
         assert result[f"sigma_over_crlb_robust_{axis}"] < 1.5 and result[f"sigma_over_crlb_rms_{axis}"] < 4.0, result
 
 
+def test_a_dim_movie_is_fitted_by_the_whole_frames_model_from_nothing_given():
+    # configs/scenes/hard/dim.toml: φ = 0.80, the spheres two digital numbers over the plate under one of noise. A
+    # single pixel's levels are the noise's, so the thresholded outlines fall apart: the fast method found 80 % at 15
+    # times the bound, and D could not be estimated. The frame averaged over 5 × 5 pixels gives the levels, the
+    # spheres' spacing the first D, and the whole frame's model every sphere near the bound.
+    scene, truth, images = hard_scene("dim", 3)
+    found = detect_movie(ArrayMovie(images, fps=840.0))
+    assert found.method == "accurate" and any("model of the whole frame" in note.text for note in found.notes)
+    assert found.diameter_px == pytest.approx(scene.diameter_px, rel=0.005)
+    shape = images[0].shape
+    result = figures(match(found.table, truth, scene.diameter_px, shape), scene.diameter_px, shape)
+    assert result["recall"] == 1.0 and result["precision"] == 1.0, result
+    for axis in ("x", "y"):
+        assert result[f"sigma_over_crlb_robust_{axis}"] < 1.3 and result[f"sigma_over_crlb_rms_{axis}"] < 1.3, result
+    assert bool(found.attrs["quality_usable"]) and found.attrs["quality_contrast"] > 20
+
+
 @pytest.mark.parametrize(
     ("method", "separation_d"),
     [(method, 1.0) for method in ALL_METHODS] + [(method, 0.8) for method in METHODS],

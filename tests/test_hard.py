@@ -1,7 +1,7 @@
 """The hard scenes (``configs/scenes/hard/``) through the whole command line as a user runs it — simulate, render,
 ``grainpipe run`` with nothing given — each to the accuracy recorded for it (the bench's ``hard`` table measures the
-same on 40 frames), every table finite; and the dim and overexposed cameras refused in one line that says what to
-do, the overexposed one then run with the D and by the method it names."""
+same on 40 frames), every table finite; and the overexposed camera refused in one line that says what to do, then
+run with the D and by the method it names."""
 
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ SHORT_MOVIE = ("--set", "metrics.min_track_frames=8", "--set", "metrics.cage_lag
 RECORDED = {
     # scene: (recall at least, precision at least, σ/CRLB robust at most, σ/CRLB RMS at most), the larger axis's
     "dense": (0.999, 0.999, 6.0, 9.0),
+    "dim": (0.999, 0.999, 1.5, 1.5),
     "lattice": (0.999, 0.999, 2.0, 5.5),
     "edge": (0.999, 0.999, 5.0, 7.5),
     "out_of_plane": (0.90, 0.98, 45.0, 500.0),
@@ -33,7 +34,6 @@ RECORDED = {
 """What the default reaches on each hard scene, with a margin over the figure measured: a regression guard, not a
 goal (the bench report's ``hard_best`` table puts each beside the best method's)."""
 REFUSED = {
-    "dim": "times it; at least 4 are needed to find every sphere",
     "overexposed": (
         "pixels are saturated (at 255): the spheres are clipped flat and their gaps closed, so D cannot be told from "
         "them: give --diameter-px D, and the spheres are fitted with the model of the whole frame, which leaves out "
@@ -81,7 +81,7 @@ def test_a_hard_scene_runs_through_with_its_recorded_accuracy(name, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(REFUSED))
-def test_a_camera_too_dim_or_overexposed_is_refused_in_one_line_that_says_what_to_do(name, tmp_path, capsys):
+def test_an_overexposed_camera_is_refused_in_one_line_that_says_what_to_do(name, tmp_path, capsys):
     truth, movie = _movie(name, tmp_path)
     capsys.readouterr()
     assert main(["run", str(movie), "-o", str(tmp_path / "run.h5")]) == 2

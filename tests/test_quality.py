@@ -110,7 +110,31 @@ def test_a_dim_frame_is_told_by_its_contrast_over_the_noise_and_a_bright_one_is_
     assert light_contrast(_lattice_frame(200.0, 40.0, 4.0)) > 20
     assert too_dim(_lattice_frame(200.0, 40.0, 4.0)) is None
     dim = _lattice_frame(6.0, 4.0, 1.0)
-    assert light_contrast(dim) < 4 and "times it; at least 4 are needed" in too_dim(dim)
+    assert light_contrast(dim) < 4 and "times it, under the 4 that the methods finding each sphere" in too_dim(dim)
+
+
+def test_a_method_that_cannot_find_dim_spheres_is_refused_and_the_one_that_can_is_named(tmp_path, capsys):
+    path = tmp_path / "dim.tif"
+    tifffile.imwrite(path, np.stack([_lattice_frame(6.0, 4.0, 1.0, seed) for seed in range(2)]))
+    target = tmp_path / "run.h5"
+    assert main(["detect", str(path), "-o", str(target), "--method", "fast", "--diameter-px", "20"]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and str(path) in lines[0] and "give --method accurate" in lines[0]
+    assert not target.exists()
+
+
+@pytest.mark.parametrize("name", ["uniform noise", "gaussian noise"])
+def test_noise_fitted_as_spheres_by_the_whole_frames_model_is_refused_by_its_contrast(
+    nothing_movies, name, tmp_path, capsys
+):
+    # Noise maxima taken for spheres stand out of the plate between them by one or two standard errors of their
+    # middles' mean: a layer's by tens (the dim hard scene's 34).
+    path = nothing_movies[name]
+    target = tmp_path / "run.h5"
+    assert main(["detect", str(path), "-o", str(target), "--method", "accurate", "--diameter-px", "20"]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and str(path) in lines[0] and "standard errors" in lines[0], lines
+    assert not target.exists()
 
 
 def test_a_frame_saturated_flat_is_told_and_its_clipped_pixels_are_left_out_of_the_noise():

@@ -4,6 +4,8 @@ mean image for looks the disk fit misreads.
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 
@@ -11,7 +13,15 @@ from pipeline.detect.config import DetectConfig
 from pipeline.detect.frame_ops import levels
 from pipeline.detect.joint_fit import quick_misfit
 from pipeline.detect.profile_fit import PROFILE_BIN_PX, RadialProfile, profile_about
+from pipeline.detect.quality import MIN_LIGHT_CONTRAST, light_contrast
 from pipeline.detect.symmetry import SymmetryLocator
+
+GUESS_BOUNDS = (0.9, 1.25)
+"""D is searched over this range of the outline's guess (:func:`estimate_diameter`), a few per cent low."""
+DIM_GUESS_BOUNDS = (0.75, 1.25)
+"""... and over this range of the spacing's guess in a dim frame: a layer's spacing exceeds D by 0 to 30 %. On the
+dim hard scene (φ = 0.80, D = 40.65 px) the misfit falls steadily to its one minimum across the whole range, at
+40.66 px."""
 
 
 def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: float = 0.02) -> float:
@@ -19,10 +29,15 @@ def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: flo
 
     A first guess is twice the median of the local maxima of the distance transform of the frame thresholded halfway
     between plate and spheres (the inscribed radius of each disk, whether or not it touches others; a few per cent
-    low). Then D is the minimum of the fit's mean squared residual
-    (:meth:`pipeline.detect.joint_fit.JointFitLocator.misfit`) over [0.9, 1.25] × that guess, by Brent's bounded
-    search (:func:`scipy.optimize.minimize_scalar`) to ``tolerance_px``, with coarser templates (supersample 2) and
-    at most 10 steps.
+    low), searched over :data:`GUESS_BOUNDS` × that guess. In a frame too dim for that
+    (:func:`pipeline.detect.quality.light_contrast` under
+    :data:`~pipeline.detect.quality.MIN_LIGHT_CONTRAST`), whose noise cuts the thresholded disks into specks, the
+    guess is the spheres' spacing over :data:`SPACING_TO_DIAMETER` (:func:`spacing_px`), searched over
+    :data:`DIM_GUESS_BOUNDS` × it, and the fit reads its levels on the frame averaged over a few pixels
+    (``averaged_levels``). Then D is the minimum of the fit's mean squared residual
+    (:meth:`pipeline.detect.joint_fit.JointFitLocator.misfit`) over that range, by Brent's bounded search
+    (:func:`scipy.optimize.minimize_scalar`) to ``tolerance_px``, with coarser templates (supersample 2) and at most
+    10 steps.
 
     Raises
     ------
@@ -36,12 +51,19 @@ def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: flo
     low, high = levels(image)
     if not high > low:
         raise ValueError("the frame is uniform")
-    mask = (image > 0.5 * (low + high)).astype(np.uint8)
-    distance = cv2.distanceTransform(mask, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    peaks = distance[(distance >= cv2.dilate(distance, np.ones((3, 3), np.uint8))) & (distance > 2.0)]
-    if not len(peaks):
-        raise ValueError("no sphere of more than 4 px is seen")
-    guess = 2.0 * float(np.median(peaks))
+    if light_contrast(frame) < MIN_LIGHT_CONTRAST:
+        spacing = spacing_px(image)
+        if spacing is None:
+            raise ValueError("the frame is too dim to show its spheres' outlines, and shows no spacing of spheres")
+        guess, bounds = spacing / SPACING_TO_DIAMETER, DIM_GUESS_BOUNDS
+        config = dataclasses.replace(config, averaged_levels=True)
+    else:
+        mask = (image > 0.5 * (low + high)).astype(np.uint8)
+        distance = cv2.distanceTransform(mask, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        peaks = distance[(distance >= cv2.dilate(distance, np.ones((3, 3), np.uint8))) & (distance > 2.0)]
+        if not len(peaks):
+            raise ValueError("no sphere of more than 4 px is seen")
+        guess, bounds = 2.0 * float(np.median(peaks)), GUESS_BOUNDS
     if guess > min(image.shape) / 3.0:
         raise ValueError(
             f"its round features are {guess:.0f} px across, more than a third of the frame's shorter side, too few "
@@ -50,7 +72,7 @@ def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: flo
 
     best = minimize_scalar(
         lambda diameter: quick_misfit(image, config, diameter),
-        bounds=(0.9 * guess, 1.25 * guess),
+        bounds=(bounds[0] * guess, bounds[1] * guess),
         method="bounded",
         options={"xatol": tolerance_px},
     )

@@ -22,6 +22,10 @@ TRANSMITTANCE_REACH_PX = (4.0, 5.0)
 LEVEL_QUANTILES = (0.05, 0.995)
 """The plate and sphere levels of a frame are these quantiles of its pixels (:func:`levels`)."""
 
+LEVEL_MEAN_PX = 5
+""":func:`mean_levels` takes the quantiles of the frame averaged over this many pixels square: five times less noise,
+and little change to a plateau many pixels wide."""
+
 NOT_FOUND = -1.0e30
 """Marks a crossing not found (NaN tests do not survive fastmath)."""
 
@@ -228,6 +232,14 @@ def levels(image: np.ndarray) -> tuple[float, float]:
         return _histogram_levels(image, *LEVEL_QUANTILES)
     low, high = percentiles(image, (100.0 * LEVEL_QUANTILES[0], 100.0 * LEVEL_QUANTILES[1]))
     return low, high
+
+
+def mean_levels(image: np.ndarray) -> tuple[float, float]:
+    """:func:`levels` of the frame averaged over :data:`LEVEL_MEAN_PX` × :data:`LEVEL_MEAN_PX` pixels. A single
+    pixel's quantiles are the noise's where the spheres stand a few times the noise out of the plate (the 5th–99.5th
+    percentile range of the dim hard scene is 4–9 DN for a contrast of two): averaging keeps the noise from widening
+    the range."""
+    return levels(cv2.blur(np.asarray(image, dtype=np.float32), (LEVEL_MEAN_PX, LEVEL_MEAN_PX)))
 
 
 @numba.njit(nogil=True, cache=True)

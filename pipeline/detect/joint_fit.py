@@ -1,8 +1,11 @@
 """The accurate method: every sphere refined against the model of the whole frame, after the convolution-based
 least-squares method of the authors' lab (M. D. Shattuck, Levich Institute); it also serves the estimate of D.
 
-1. **Levels.** The plate level B and the sphere level start as the 5th and 99.5th percentiles of the frame; B is
-   refitted by linear least squares at every step of the fit.
+1. **Levels.** The plate level B and the sphere level start as the 5th and 99.5th percentiles of the frame, or, with
+   ``averaged_levels`` (a dim movie, whose single pixels spread them by its noise), of the frame averaged over 5 × 5
+   pixels (:func:`pipeline.detect.frame_ops.mean_levels`; on frames that are not dim it lowers the sphere level
+   where defocus narrows the peaks, and the accurate method found 94.5 % of the spheres of the all-effects hard scene
+   instead of 99.3 %); B is refitted by linear least squares at every step of the fit.
 2. **Candidates.** Local maxima of the frame smoothed with a Gaussian of σ = ``smoothing_diameters`` · D, at least
    ``separation_diameters`` · D apart, brighter than B + ``threshold`` × (sphere level − B); sub-pixel start by a
    parabola through the maximum and its neighbours.
@@ -31,7 +34,7 @@ from scipy.spatial import cKDTree
 
 from pipeline.compiled import FASTMATH
 from pipeline.detect.config import DetectConfig
-from pipeline.detect.frame_ops import drop_duplicates, levels, moments, peaks, saturation
+from pipeline.detect.frame_ops import drop_duplicates, levels, mean_levels, moments, peaks, saturation
 from pipeline.detect.locator import DETECTION_COLUMNS, Locator
 from pipeline.particle_model import TAIL, Look, build_templates, composite, lerp, phase_of, row_spans
 
@@ -319,7 +322,7 @@ class JointFitLocator(Locator):
         the fitted spheres' median peak: its own is hidden by the clip, and left free it trades against the cap's
         position."""
         image = np.ascontiguousarray(frame, dtype=np.float32)
-        plate, top = levels(image)
+        plate, top = mean_levels(image) if self.config.averaged_levels else levels(image)
         if not top > plate:  # a uniform frame holds no sphere
             return None
         xs, ys = self.candidates(image, plate, top - plate)
@@ -343,13 +346,18 @@ class JointFitLocator(Locator):
         plate, xs, ys, amps, variances = self._fit(
             image, clipped, plate, xs, ys, amps, max(1, self.config.iterations - first), free
         )
-        limit = 0.5 * self.config.diameter_px
+        good = self._kept(plate, xs, ys, amps, variances, start_x, start_y)
+        return image, plate, xs[good], ys[good], amps[good], variances[good]
+
+    def _kept(self, plate, xs, ys, amps, variances, start_x, start_y) -> np.ndarray:
+        """Which fits are spheres: finite, with a finite variance, brighter than the plate, less than D/2 from
+        their start, and of two closer than the separation the more certain."""
         moved = np.hypot(xs - start_x, ys - start_y)
-        good = np.isfinite(xs) & np.isfinite(ys) & (moved < limit) & (amps > plate)
+        good = np.isfinite(xs) & np.isfinite(ys) & (moved < 0.5 * self.config.diameter_px) & (amps > plate)
         good &= np.all(np.isfinite(variances), axis=1)
         distance = self.config.separation_diameters * self.config.diameter_px
         drop_duplicates(xs, ys, variances.sum(axis=1), good, distance)
-        return image, plate, xs[good], ys[good], amps[good], variances[good]
+        return good
 
     def locate_array(self, frame: np.ndarray) -> np.ndarray:
         """Every sphere of one frame as rows in the order of :data:`pipeline.detect.locator.COLUMNS`; all finite."""

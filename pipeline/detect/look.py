@@ -32,9 +32,10 @@ ROBUST_SIGMA = 1.4826
 
 def bright_share(frame: np.ndarray, table: np.ndarray, diameter_px: float) -> float:
     """The share of the pixels within D/2 of the centres found (rows of :data:`pipeline.detect.locator.COLUMNS`)
-    that are brighter than halfway between the frame's plate and sphere levels
-    (:func:`pipeline.detect.frame_ops.levels`): about 0.9 for the bright disks the ideal-particle fits assume, far
-    less for a specular sphere's highlight ring or a gaussian spot; NaN without a sphere."""
+    that are brighter than halfway between the frame's plate and sphere levels, in the frame averaged over a square
+    of about D/8 (odd; a dim frame's single pixels straddle halfway by noise, and a wider square would blur small
+    disks into their gaps): about 0.9 for the bright disks the ideal-particle fits assume, far less for a specular
+    sphere's highlight ring or a gaussian spot; NaN without a sphere."""
     height, width = frame.shape
     covered = np.zeros((height, width), dtype=np.uint8)
     shift = 4  # cv2.circle's fixed-point bits: centres and radius to 1/16 px
@@ -44,8 +45,10 @@ def bright_share(frame: np.ndarray, table: np.ndarray, diameter_px: float) -> fl
     inside = covered > 0
     if not inside.any():
         return float("nan")
-    low, high = levels(frame)
-    return float(np.mean(frame[inside] > 0.5 * (low + high)))
+    box = 2 * int(diameter_px / 16.0) + 1
+    averaged = cv2.blur(np.asarray(frame, dtype=np.float32), (box, box))
+    low, high = levels(averaged)
+    return float(np.mean(averaged[inside] > 0.5 * (low + high)))
 
 
 def pixel_noise(frame: np.ndarray, valid: np.ndarray | None = None) -> float:

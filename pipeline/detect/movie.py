@@ -24,7 +24,7 @@ from pipeline.detect.background import FlatFielded, estimate_illumination, estim
 from pipeline.detect.config import DetectConfig
 from pipeline.detect.diameter import estimated_diameter
 from pipeline.detect.edge_fit import FastLocator
-from pipeline.detect.frame_ops import saturation
+from pipeline.detect.frame_ops import LEVEL_MEAN_PX, saturation
 from pipeline.detect.locator import COLUMNS, Locator
 from pipeline.detect.look import look_note, method_for_look
 from pipeline.detect.methods import make_locator
@@ -308,10 +308,26 @@ def _decide(
         notes.append(Note("colour", f"{reader.path} is in colour; frames are converted to grey"))
     as_read = reader.first_frame()
     dim = too_dim(as_read)
-    if dim is not None:
+    if dim is not None and method_given and config.method != "accurate":
         if config.refuse_unusable:
-            raise InputError(reader.path, f"frame {start}: {dim}")
+            raise InputError(
+                reader.path,
+                f"frame {start}: {dim}: --method {config.method} cannot find them; leave --method out, or give "
+                "--method accurate, which fits the model of the whole frame; or expose longer, open the aperture or "
+                "raise the light",
+            )
         notes.append(Note("quality", f"frame {start}: {dim}"))
+    elif dim is not None:
+        # Only the whole frame's model, started from the frame averaged over a few pixels, finds such spheres.
+        config = dataclasses.replace(config, method="accurate", averaged_levels=True)
+        notes.append(
+            Note(
+                "method",
+                f"frame {start}: {dim}: they are fitted with the model of the whole frame, started where the frame "
+                f"averaged over {LEVEL_MEAN_PX} × {LEVEL_MEAN_PX} pixels is brightest (--method accurate); expose "
+                "longer, open the aperture or raise the light for more precise positions",
+            )
+        )
     clipped = too_saturated(as_read) if config.diameter_px == 0 else None
     if clipped is not None:
         raise InputError(reader.path, f"frame {start}: {clipped}")
@@ -360,7 +376,8 @@ def _decide(
                 "(--method accurate)",
             )
         )
-    chosen, share = (config.method, math.nan) if method_given or clipped_flat else method_for_look(first, config)
+    kept = method_given or clipped_flat or dim is not None
+    chosen, share = (config.method, math.nan) if kept else method_for_look(first, config)
     if chosen != config.method:
         config = dataclasses.replace(config, method=chosen)
         notes.append(

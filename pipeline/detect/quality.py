@@ -12,9 +12,9 @@ method sees it, is judged on four figures:
   :data:`MAX_COVERAGE` (projections of spheres in one layer overlap little);
 * ``contrast``: the median over those spheres of how far their middles (within R/2) stand out of the plate, in
   units of the noise of that mean, (mean − plate) √n / σ, n the pixels averaged, σ the pixel noise
-  (:func:`pipeline.detect.look.pixel_noise`) and the plate the frame's 5th percentile: at least
-  :data:`MIN_CONTRAST` (the paper's camera gives several hundred; maxima of pure noise taken for spheres of a few
-  px give about 4);
+  (:func:`pipeline.detect.look.pixel_noise`) and the plate the median of the pixels beyond 1.1 R of every sphere
+  found: at least :data:`MIN_CONTRAST` (the paper's camera gives several hundred, the dim hard scene 34; noise
+  fitted as spheres by the accurate method gives 1–2);
 * ``unexplained``: :func:`pipeline.detect.look.unexplained_ratio` for the fast and accurate methods, at most
   :data:`MAX_UNEXPLAINED` (1.0 for rendered bright disks, 4.7 back-lit, 5.8 moving out of the focal plane, 57 with
   every optical effect at once — blur, depth, uneven light and a textured plate; a specular sphere fitted as a disk
@@ -32,12 +32,14 @@ import cv2
 import numpy as np
 
 from pipeline.detect.config import DetectConfig
-from pipeline.detect.frame_ops import disc_mean, levels, saturation
+from pipeline.detect.frame_ops import disc_mean, mean_levels, saturation
 from pipeline.detect.look import pixel_noise, unexplained_ratio
 
 MIN_LIGHT_CONTRAST = 4.0
 """Spheres must stand this many times the pixel noise out of the plate (:func:`light_contrast`) for the candidates
-and fits to find every one: below it, noise moves the thresholded outlines by pixels and splits or joins spheres."""
+and fits of the methods that find each sphere on its own to find every one: below it, noise moves the thresholded
+outlines by pixels and splits or joins spheres (the fast method finds 80 % of the dim hard scene's at 2.1 times,
+15 times the CRLB off)."""
 SATURATED_NOTE = 0.01
 """A first frame with more than this share of its pixels saturated is said to be (a note, and ``quality_saturated``)."""
 MAX_SATURATED_ESTIMATE = 0.2
@@ -91,11 +93,11 @@ def saturated_share(frame: np.ndarray) -> float:
 
 
 def _light_and_noise(frame: np.ndarray) -> tuple[float, float]:
-    """The 99.5th minus the 5th percentile of the frame averaged over 5 × 5 pixels
-    (:func:`pipeline.detect.frame_ops.levels`; averaging keeps the noise from widening the range), and the pixel
-    noise σ (:func:`pipeline.detect.look.pixel_noise`, saturated pixels left out)."""
+    """The sphere level minus the plate level of the frame averaged over a few pixels
+    (:func:`pipeline.detect.frame_ops.mean_levels`), and the pixel noise σ (:func:`pipeline.detect.look.pixel_noise`,
+    saturated pixels left out)."""
     image = np.asarray(frame, dtype=np.float32)
-    low, high = levels(cv2.blur(image, (5, 5)))
+    low, high = mean_levels(image)
     return float(high - low), pixel_noise(image, unsaturated(frame))
 
 
@@ -108,10 +110,11 @@ def light_contrast(frame: np.ndarray) -> float:
 
 
 def too_dim(frame: np.ndarray) -> str | None:
-    """What is wrong with a first frame (as read) whose spheres stand too little out of the noise to be found, in
-    words; None when they stand out enough (:data:`MIN_LIGHT_CONTRAST`), and for a frame with more than
-    :data:`SATURATED_NOTE` of its pixels saturated (light enough; its unclipped pixels are mostly edges, whose steps
-    would be taken for noise)."""
+    """What is wrong with a first frame (as read) whose spheres stand too little out of the noise for the methods
+    that find each sphere on its own, in words; None when they stand out enough (:data:`MIN_LIGHT_CONTRAST`), and
+    for a frame with more than :data:`SATURATED_NOTE` of its pixels saturated (light enough; its unclipped pixels are
+    mostly edges, whose steps would be taken for noise). The model of the whole frame still finds such spheres
+    (:mod:`pipeline.detect.joint_fit`)."""
     if saturated_share(frame) > SATURATED_NOTE:
         return None
     light, noise = _light_and_noise(frame)
@@ -119,9 +122,8 @@ def too_dim(frame: np.ndarray) -> str | None:
     if contrast >= MIN_LIGHT_CONTRAST:
         return None
     return (
-        f"the spheres stand {light:.3g} out of the plate over {noise:.3g} of pixel noise ({contrast:.1f} times it; "
-        f"at least {MIN_LIGHT_CONTRAST:g} are needed to find every sphere): expose longer, open the aperture or raise "
-        "the light"
+        f"the spheres stand {light:.3g} out of the plate over {noise:.3g} of pixel noise ({contrast:.1f} times it, "
+        f"under the {MIN_LIGHT_CONTRAST:g} that the methods finding each sphere on its own need)"
     )
 
 
@@ -157,7 +159,7 @@ def assess(
     radius = 0.5 * diameter
     whole = (x >= radius) & (x <= width - 1 - radius) & (y >= radius) & (y <= height - 1 - radius)
     inside = int(np.sum(whole))
-    contrast = _contrast(np.asarray(frame, dtype=np.float64), x[whole], y[whole], 0.5 * radius, valid)
+    contrast = _contrast(np.asarray(frame, dtype=np.float64), x[whole], y[whole], 0.5 * radius, valid, (x, y), radius)
     room = (width - diameter) * (height - diameter)
     coverage = inside * math.pi * diameter**2 / 4.0 / room if room > 0 else math.inf
     fits_model = config.method in ("fast", "accurate") and not config.fit_size
@@ -183,12 +185,27 @@ def assess(
     return Quality(inside, float(coverage), float(contrast), float(unexplained), saturated, tuple(problems))
 
 
-def _contrast(image: np.ndarray, xs: np.ndarray, ys: np.ndarray, reach: float, valid: np.ndarray | None) -> float:
-    """The median (mean within ``reach`` − plate) √n / σ over the centres given (module docstring); NaN for none."""
+def _contrast(
+    image: np.ndarray,
+    xs: np.ndarray,
+    ys: np.ndarray,
+    reach: float,
+    valid: np.ndarray | None,
+    everywhere: tuple[np.ndarray, np.ndarray],
+    radius: float,
+) -> float:
+    """The median (mean within ``reach`` − plate) √n / σ over the centres given (module docstring), the plate the
+    median of the pixels beyond 1.1 ``radius`` of ``everywhere`` a sphere was found (the frame's 5th percentile where
+    none is); NaN for none."""
     if not len(xs):
         return math.nan
     noise = pixel_noise(image, valid)
-    plate = float(np.percentile(image, 5))
+    beyond = np.ones(image.shape, np.uint8)
+    shift = 4  # cv2.circle's fixed-point bits
+    for x, y in zip(*everywhere, strict=True):
+        centre = (round(x * 2**shift), round(y * 2**shift))
+        cv2.circle(beyond, centre, round(1.1 * radius * 2**shift), 0, thickness=-1, shift=shift)
+    plate = float(np.median(image[beyond > 0])) if beyond.any() else float(np.percentile(image, 5))
     pixels = max(1, int(np.sum(np.hypot(*np.mgrid[-reach : reach + 1, -reach : reach + 1]) <= reach)))
     middles = np.array([disc_mean(image, x, y, reach) for x, y in zip(xs, ys, strict=True)])
     if not noise > 0:

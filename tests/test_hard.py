@@ -96,5 +96,5 @@ def test_an_overexposed_camera_is_refused_in_one_line_that_says_what_to_do(name,
         result = _scored(tmp_path / "run.h5", truth)
         assert open_run(tmp_path / "run.h5").attrs["detect_method"] == "accurate"
         assert result["finite"] and result["recall"] >= 0.999 and result["precision"] >= 0.999, result
-        assert result["robust"] <= 1.5 and result["rms"] <= 3.5, result
+        assert result["robust"] <= 1.5 and result["rms"] <= 2.0, result
         print(name, {key: round(float(result[key]), 4) for key in ("recall", "precision", "robust", "rms")})

@@ -43,11 +43,12 @@ MISSING_GAIN = 0.02
 on the plate would (:meth:`JointFitLocator.missing`): a cap whose centre lies 0.9 R beyond the frame's edge shows
 about that much. Caps left out pull their neighbours' fits and so bias the estimate of D low."""
 
-CAP_SIGNIFICANCE = 100.0
+CAP_SIGNIFICANCE = 10.0
 """In a saturated frame, a start for a sphere beyond the frame's edge must remove at least this many times the
-squared pixel noise (:meth:`JointFitLocator.missing`): the unclipped rims of clipped spheres leave residuals of many
-times the noise. On the overexposed hard scene bounds from 25 to 100 give the same accuracy within a few percent; the
-larger starts fewer caps on such residuals."""
+squared pixel noise (:meth:`JointFitLocator.missing`). An overexposed sphere's halo reaches beyond R, so a sphere
+whose centre lies almost R beyond the edge still shows a bright column or two that pulls its neighbour inside. On the
+overexposed hard scene (10 frames) bounds from 2 to 10 give the same σ/CRLB RMS (1.12–1.13), 25 gives 1.26 and 100
+gives 2.0: the caps left out are the tail."""
 
 
 def _beyond_frame(xs: np.ndarray, ys: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -347,6 +348,16 @@ class JointFitLocator(Locator):
             image, clipped, plate, xs, ys, amps, max(1, self.config.iterations - first), free
         )
         good = self._kept(plate, xs, ys, amps, variances, start_x, start_y)
+        if clipped is not None and clipped.any() and not good.all():
+            # In a clipped frame a cap start that ended on a sphere fitted already, or ran off, pulled its
+            # neighbours while it was in the model: they are fitted again without it. (Elsewhere the fits dropped
+            # include one of two spheres overlapping out of the plane, whose partner was fitted beside it: fitted
+            # again alone, it takes both, and the out-of-plane hard scene's robust σ/CRLB went from 19 to 62.)
+            xs, ys, amps, free, start_x, start_y = (a[good] for a in (xs, ys, amps, free, start_x, start_y))
+            plate, xs, ys, amps, variances = self._fit(
+                image, clipped, plate, xs, ys, amps, max(1, self.config.iterations - first), free
+            )
+            good = self._kept(plate, xs, ys, amps, variances, start_x, start_y)
         return image, plate, xs[good], ys[good], amps[good], variances[good]
 
     def _kept(self, plate, xs, ys, amps, variances, start_x, start_y) -> np.ndarray:

@@ -318,14 +318,14 @@ def _decide(
             )
         notes.append(Note("quality", f"frame {start}: {dim}"))
     elif dim is not None:
-        # Only the whole frame's model, started from the frame averaged over a few pixels, finds such spheres.
+        # Only the whole frame's model, its levels read on the frame averaged over a few pixels, finds such spheres.
         config = dataclasses.replace(config, method="accurate", averaged_levels=True)
         notes.append(
             Note(
                 "method",
-                f"frame {start}: {dim}: they are fitted with the model of the whole frame, started where the frame "
-                f"averaged over {LEVEL_MEAN_PX} × {LEVEL_MEAN_PX} pixels is brightest (--method accurate); expose "
-                "longer, open the aperture or raise the light for more precise positions",
+                f"frame {start}: {dim}: they are fitted with the model of the whole frame, its levels read on the "
+                f"frame averaged over {LEVEL_MEAN_PX} × {LEVEL_MEAN_PX} pixels (--method accurate); expose longer, "
+                "open the aperture or raise the light for more precise positions",
             )
         )
     clipped = too_saturated(as_read) if config.diameter_px == 0 else None

@@ -196,7 +196,7 @@ def _contrast(
 ) -> float:
     """The median (mean within ``reach`` − plate) √n / σ over the centres given (module docstring), the plate the
     median of the pixels beyond 1.1 ``radius`` of ``everywhere`` a sphere was found (the frame's 5th percentile where
-    none is); NaN for none."""
+    no pixel lies beyond them); NaN for no centre."""
     if not len(xs):
         return math.nan
     noise = pixel_noise(image, valid)

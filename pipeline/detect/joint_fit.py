@@ -16,7 +16,9 @@ least-squares method of the authors' lab (M. D. Shattuck, Levich Institute); it 
    model still lacks join the fit, started at the maxima of the squared residual one more sphere would remove
    (:meth:`JointFitLocator.missing`): caps of spheres beyond the frame's edge, whose light would pull their
    neighbours, and, out of the focal plane, spheres partly hidden by a nearer one or sharing one candidate with it.
-   Of two fits closer than ``separation_diameters`` · D (two starts on one sphere), the less certain is dropped.
+   Of two fits closer than ``separation_diameters`` · D (two starts on one sphere), the less certain is dropped;
+   in a saturated frame, where such starts are caps whose few pixels let them wander, the rest are then fitted
+   again without them.
 4. **Uncertainty.** ``ep`` is the standard error of the centre from the fit, √(σ̂² [(JᵀJ)⁻¹]), σ̂² the residual
    variance of the sphere's pixels, averaged over x and y.
 

@@ -185,10 +185,10 @@ def test_an_overexposed_movie_with_d_given_is_fitted_with_its_clipped_pixels_cen
     # configs/scenes/hard/overexposed.toml: φ = 0.80, a sphere's peak three times the 8-bit range, 87 % of the
     # pixels at 255. Its plate (an even 40 DN) and light cannot be read between spheres whose clipped edges meet: the
     # frames are fitted as read, by the whole frame's model, which censors the clipped pixels. With the frames
-    # prepared and the clipped pixels fitted as data, the errors were 24 (robust) and 28 (RMS) times the bound. The
-    # caps beyond the frame's edge whose halo shows only a column or two, left out of the model, put the spheres
-    # beside them 2.4 times the bound off (RMS); started, and the neighbours of a cap start that came to nothing
-    # fitted again without it, they are at 1.2.
+    # prepared and the clipped pixels fitted as data, the errors were 24 (robust) and 28 (RMS) times the bound. With
+    # the caps beyond the frame's edge whose halo shows only a column or two left out of the model, the RMS was 2.4
+    # (the bench's 40 frames) and 3.2 here; with them started, and the neighbours of a cap start that came to nothing
+    # fitted again without it, 1.4 and 1.2.
     scene, truth, images = hard_scene("overexposed", 3)
     found = detect_movie(ArrayMovie(images, fps=840.0), diameter_px=scene.diameter_px)
     topics = [note.topic for note in found.notes]

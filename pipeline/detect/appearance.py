@@ -40,7 +40,7 @@ from pipeline.detect.background import signal_illumination
 from pipeline.detect.config import DetectConfig
 from pipeline.detect.diameter import estimated_diameter
 from pipeline.detect.edge_fit import FastLocator
-from pipeline.detect.frame_ops import levels
+from pipeline.detect.frame_ops import disk_mask, levels
 from pipeline.detect.look import bright_share
 
 MORPHOLOGY_DIAMETERS = 1.25
@@ -212,18 +212,13 @@ def darker_than_plate(frame: np.ndarray, table: np.ndarray, diameter_px: float) 
     highlights, whose median is not bright."""
     if not len(table):
         return False
-    middles = np.zeros(frame.shape, np.uint8)
-    beyond = np.ones(frame.shape, np.uint8)
-    shift = 4  # cv2.circle's fixed-point bits
-    for x, y in table[:, :2]:
-        centre = (round(x * 2**shift), round(y * 2**shift))
-        cv2.circle(middles, centre, round(0.25 * diameter_px * 2**shift), 1, thickness=-1, shift=shift)
-        cv2.circle(beyond, centre, round(0.55 * diameter_px * 2**shift), 0, thickness=-1, shift=shift)
+    middles = disk_mask(frame.shape, table[:, 0], table[:, 1], 0.25 * diameter_px)
+    beyond = ~disk_mask(frame.shape, table[:, 0], table[:, 1], 0.55 * diameter_px)
     if not middles.any() or not beyond.any():
         return False
     low, high = levels(np.asarray(frame))
     half = 0.5 * (low + high)
-    return float(np.median(frame[middles > 0])) < half < float(np.median(frame[beyond > 0]))
+    return float(np.median(frame[middles])) < half < float(np.median(frame[beyond]))
 
 
 def decide_appearance(frame: np.ndarray, config: DetectConfig, dark: bool, diameter_px: float) -> Appearance:

@@ -234,6 +234,17 @@ def levels(image: np.ndarray) -> tuple[float, float]:
     return low, high
 
 
+def disk_mask(shape: tuple[int, int], xs: np.ndarray, ys: np.ndarray, radius_px: float) -> np.ndarray:
+    """The pixels of a frame of ``shape`` (height, width) within ``radius_px`` of any centre (x, y in px), as a
+    boolean mask, drawn by :func:`cv2.circle` with centres and radius to 1/16 px."""
+    mask = np.zeros(shape, np.uint8)
+    shift = 4  # cv2.circle's fixed-point bits
+    radius = round(radius_px * 2**shift)
+    for x, y in zip(xs, ys, strict=True):
+        cv2.circle(mask, (round(x * 2**shift), round(y * 2**shift)), radius, 1, thickness=-1, shift=shift)
+    return mask > 0
+
+
 def mean_levels(image: np.ndarray) -> tuple[float, float]:
     """:func:`levels` of the frame averaged over :data:`LEVEL_MEAN_PX` × :data:`LEVEL_MEAN_PX` pixels. A single
     pixel's quantiles are the noise's where the spheres stand a few times the noise out of the plate (the 5th–99.5th

@@ -5,7 +5,7 @@ least-squares method of the authors' lab (M. D. Shattuck, Levich Institute); it 
    ``averaged_levels`` (a dim movie, whose single pixels spread them by its noise), of the frame averaged over 5 × 5
    pixels (:func:`pipeline.detect.frame_ops.mean_levels`; on frames that are not dim it lowers the sphere level
    where defocus narrows the peaks, and the accurate method found 94.5 % of the spheres of the all-effects hard scene
-   instead of 99.3 %); B is refitted by linear least squares at every step of the fit.
+   instead of 99.3 %, 10 frames, D given); B is refitted by linear least squares at every step of the fit.
 2. **Candidates.** Local maxima of the frame smoothed with a Gaussian of σ = ``smoothing_diameters`` · D, at least
    ``separation_diameters`` · D apart, brighter than B + ``threshold`` × (sphere level − B); sub-pixel start by a
    parabola through the maximum and its neighbours.
@@ -49,8 +49,8 @@ CAP_SIGNIFICANCE = 10.0
 """In a saturated frame, a start for a sphere beyond the frame's edge must remove at least this many times the
 squared pixel noise (:meth:`JointFitLocator.missing`). An overexposed sphere's halo reaches beyond R, so a sphere
 whose centre lies almost R beyond the edge still shows a bright column or two that pulls its neighbour inside. On the
-overexposed hard scene (10 frames) bounds from 2 to 10 give the same σ/CRLB RMS (1.12–1.13), 25 gives 1.26 and 100
-gives 2.0: the caps left out are the tail."""
+overexposed hard scene (10 frames, D given; the larger axis) bounds from 2 to 10 give the same σ/CRLB RMS (1.13),
+25 gives 1.26 and 100 gives 1.79: the caps left out are the tail."""
 
 
 def _beyond_frame(xs: np.ndarray, ys: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -354,7 +354,7 @@ class JointFitLocator(Locator):
             # In a clipped frame a cap start that ended on a sphere fitted already, or ran off, pulled its
             # neighbours while it was in the model: they are fitted again without it. (Elsewhere the fits dropped
             # include one of two spheres overlapping out of the plane, whose partner was fitted beside it: fitted
-            # again alone, it takes both, and the out-of-plane hard scene's robust σ/CRLB went from 19 to 62.)
+            # again alone, it takes both: the out-of-plane hard scene's robust σ/CRLB went from 18 to 64, 10 frames.)
             xs, ys, amps, free, start_x, start_y = (a[good] for a in (xs, ys, amps, free, start_x, start_y))
             plate, xs, ys, amps, variances = self._fit(
                 image, clipped, plate, xs, ys, amps, max(1, self.config.iterations - first), free

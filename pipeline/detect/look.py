@@ -16,7 +16,7 @@ import numpy as np
 from pipeline.detect.background import FlatFielded
 from pipeline.detect.config import DetectConfig
 from pipeline.detect.edge_fit import FastLocator
-from pipeline.detect.frame_ops import levels
+from pipeline.detect.frame_ops import disk_mask, levels
 from pipeline.detect.joint_fit import quick_misfit
 from pipeline.detect.locator import Locator
 
@@ -36,13 +36,7 @@ def bright_share(frame: np.ndarray, table: np.ndarray, diameter_px: float) -> fl
     of about D/8 (odd; a dim frame's single pixels straddle halfway by noise, and a wider square would blur small
     disks into their gaps): about 0.9 for the bright disks the ideal-particle fits assume, far less for a specular
     sphere's highlight ring or a gaussian spot; NaN without a sphere."""
-    height, width = frame.shape
-    covered = np.zeros((height, width), dtype=np.uint8)
-    shift = 4  # cv2.circle's fixed-point bits: centres and radius to 1/16 px
-    for x, y in table[:, :2]:
-        centre = (round(x * 2**shift), round(y * 2**shift))
-        cv2.circle(covered, centre, round(0.5 * diameter_px * 2**shift), 1, thickness=-1, shift=shift)
-    inside = covered > 0
+    inside = disk_mask(frame.shape, table[:, 0], table[:, 1], 0.5 * diameter_px)
     if not inside.any():
         return float("nan")
     box = 2 * int(diameter_px / 16.0) + 1

@@ -28,11 +28,10 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-import cv2
 import numpy as np
 
 from pipeline.detect.config import DetectConfig
-from pipeline.detect.frame_ops import disc_mean, mean_levels, saturation
+from pipeline.detect.frame_ops import disc_mean, disk_mask, mean_levels, saturation
 from pipeline.detect.look import pixel_noise, unexplained_ratio
 
 MIN_LIGHT_CONTRAST = 4.0
@@ -200,12 +199,8 @@ def _contrast(
     if not len(xs):
         return math.nan
     noise = pixel_noise(image, valid)
-    beyond = np.ones(image.shape, np.uint8)
-    shift = 4  # cv2.circle's fixed-point bits
-    for x, y in zip(*everywhere, strict=True):
-        centre = (round(x * 2**shift), round(y * 2**shift))
-        cv2.circle(beyond, centre, round(1.1 * radius * 2**shift), 0, thickness=-1, shift=shift)
-    plate = float(np.median(image[beyond > 0])) if beyond.any() else float(np.percentile(image, 5))
+    beyond = ~disk_mask(image.shape, *everywhere, 1.1 * radius)
+    plate = float(np.median(image[beyond])) if beyond.any() else float(np.percentile(image, 5))
     pixels = max(1, int(np.sum(np.hypot(*np.mgrid[-reach : reach + 1, -reach : reach + 1]) <= reach)))
     middles = np.array([disc_mean(image, x, y, reach) for x, y in zip(xs, ys, strict=True)])
     if not noise > 0:

@@ -48,6 +48,7 @@ from typing import Any
 import cv2
 import numpy as np
 import pandas as pd
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from pipeline import __version__
@@ -1039,6 +1040,9 @@ def bench_colloids(repeats: int, grainpipe: Sequence[str], trackpy: Any) -> list
             }
         )
     accounts = colloid_accounts(frames, prepare, plan, found["grainpipe"], reference)
+    exact = [
+        trackpy.locate(exact_bandpass(frame), WALKTHROUGH["diameter"], preprocess=False, minmass=20) for frame in grey
+    ]
     return [
         Table(
             "detect_colloids",
@@ -1055,7 +1059,70 @@ def bench_colloids(repeats: int, grainpipe: Sequence[str], trackpy: Any) -> list
             "Real colloids: where the features of each list that the other lacks within 1 px lie",
             accounts,
         ),
+        colloid_background(grey, found["grainpipe"], reference, [t[["x", "y"]].to_numpy() for t in exact]),
     ]
+
+
+def exact_bandpass(grey: np.ndarray) -> np.ndarray:
+    """trackpy's walkthrough band-pass of a grey 8-bit frame (inverted, Gaussian of σ 1 px truncated at 4σ with
+    zeros beyond the edge, minus the mean over an 11 × 11 box with edges replicated, clipped to 0 below 1) computed
+    in floating point; ``trackpy.locate`` filters the integer frame's box mean into an integer array."""
+    inverted = 255.0 - np.asarray(grey, dtype=np.float64)
+    low = ndimage.gaussian_filter(inverted, 1.0, truncate=4.0, mode="constant", cval=0.0)
+    band = low - ndimage.uniform_filter(inverted, WALKTHROUGH["diameter"], mode="nearest")
+    return np.where(band >= 1.0, band, 0.0)
+
+
+def colloid_background(
+    grey: list[np.ndarray], found: pd.DataFrame, reference: pd.DataFrame, exact: list[np.ndarray]
+) -> Table:
+    """trackpy's walkthrough answer split by whether ``trackpy.locate`` finds a feature again (within 1 px) when
+    its band-pass is computed exactly (:func:`exact_bandpass`, given with ``preprocess=False`` and the same
+    ``minmass``), with the share of each part that grainpipe's list matches within 1 px; and how much lower
+    trackpy's integer box mean lies than the exact one."""
+    counts = {True: [0, 0], False: [0, 0]}
+    for index, frame_exact in enumerate(exact):
+        theirs = reference[reference.frame == index][["x", "y"]].to_numpy()
+        ours = found[found.frame == index][["x", "y"]].to_numpy()
+        again = cKDTree(frame_exact).query(theirs)[0] <= 1.0 if len(frame_exact) else np.zeros(len(theirs), bool)
+        matched = cKDTree(ours).query(theirs)[0] <= 1.0
+        for kind in (True, False):
+            counts[kind][0] += int(np.sum(again == kind))
+            counts[kind][1] += int(np.sum((again == kind) & matched))
+    lowered = []
+    for frame in grey:
+        inverted = 255 - np.asarray(frame, dtype=np.uint8)
+        integer = ndimage.uniform_filter1d(
+            ndimage.uniform_filter1d(inverted, 11, axis=0, mode="nearest"), 11, 1, mode="nearest"
+        )
+        lowered.append(ndimage.uniform_filter(inverted.astype(np.float64), 11, mode="nearest") - integer)
+    lowered = np.concatenate([a.ravel() for a in lowered])
+    radius = WALKTHROUGH["diameter"] // 2
+    offsets = np.arange(-radius, radius + 1)
+    mask_pixels = int(np.sum(offsets[:, None] ** 2 + offsets[None, :] ** 2 <= radius**2))
+    rows = [
+        {
+            "trackpy's walkthrough features": label,
+            "features": counts[kind][0],
+            "share of the list": counts[kind][0] / len(reference),
+            "ours within 1 px": counts[kind][1] / max(counts[kind][0], 1),
+        }
+        for kind, label in (
+            (True, "found again with the band-pass computed exactly"),
+            (False, "found only with trackpy's integer box mean"),
+        )
+    ]
+    return Table(
+        "detect_colloids_background",
+        "Real colloids: trackpy's walkthrough answer, with its band-pass computed exactly and as trackpy computes it",
+        pd.DataFrame(rows),
+        note=f"trackpy.locate filters an integer frame's box mean into an integer array, which truncates each of its "
+        f"two passes: on these frames its background lies {np.mean(lowered):.2f} levels below the exact mean (up to "
+        f"{np.max(lowered):.2f}), and the band-pass above it by as much, before the clip at 1. Over the 81 pixels of "
+        f"the mask that adds about {mask_pixels * np.mean(lowered):.0f} levels to a feature's mass, against the "
+        "walkthrough's minmass of 20. The first row is trackpy.locate(band, 11, preprocess=False, minmass=20) on "
+        "the band-pass computed in floating point.",
+    )
 
 
 def colloid_agreement(found: pd.DataFrame, reference: pd.DataFrame) -> dict[str, float]:

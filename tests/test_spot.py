@@ -154,8 +154,10 @@ def test_the_default_finds_the_real_colloids_as_dark_spots(bulk_water):
 def test_the_real_colloids_agree_with_trackpy(bulk_water):
     """Of trackpy's 10 359 features, 87.6 % have a detection within 1 px (median distance 0.11 px); the rest are
     features below the spots' mass threshold (3.0 %), placed 1–3 px apart (4.1 %), at the frame's edge (0.2 %) and
-    trackpy's maxima on faint haze where the band-pass shows no spot (5.1 %). Bounds a little below what is
-    measured, so that a change of the method that loses agreement fails."""
+    trackpy's maxima on faint haze where the band-pass shows no spot (5.1 %). Of the 71 % that trackpy finds again
+    when its band-pass is computed exactly, 99.5 % are matched (the bench's ``detect_colloids_background``; trackpy
+    is not a test dependency). Bounds a little below what is measured, so that a change of the method that loses
+    agreement fails."""
     _, found, reference = bulk_water
     matched, distances = 0, []
     for frame, theirs in reference.groupby("frame"):

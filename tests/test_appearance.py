@@ -114,3 +114,26 @@ def test_a_plate_that_brightens_apart_from_the_spheres_is_subtracted(movie):
     inside = (x >= 20) & (x <= 491) & (y >= 20) & (y <= 491)
     # Left in, the ramp moved the centres by 0.055 px (median) and up to 0.21 px.
     assert np.median(distance[inside]) < 0.01 and np.all(distance[inside] < 0.03)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("phi", [0.50, 0.72, 0.80])
+def test_backlit_layers_are_found_by_the_default_at_the_crlb_bound(phi, tmp_path):
+    """The back-lit look on the paper window, 40 frames, through an AVI and the default with nothing given: every
+    sphere at least D/2 inside found, nothing else, at most 1.5 × the CRLB on either axis, robust and RMS (measured:
+    φ = 0.50 1.17 / 1.12 and 1.20 / 1.19, φ = 0.72 1.24 / 1.21 and 1.28 / 1.28, φ = 0.80 1.29 / 1.28 and
+    1.41 / 1.45; at φ = 0.80 the last step's 1-px annulus and a D 0.5 % low gave an RMS of 1.54 / 1.64)."""
+    from synthetic.bench import BACKLIT as BACKLIT_CAMERA
+    from synthetic.bench import bench_movie
+
+    scene, truth, path = bench_movie((f"particles.phi={phi}", *BACKLIT_CAMERA), 40, tmp_path)
+    found = pipeline.detect_movie(path)
+    diameter = scene.diameter_px
+    assert found.attrs["polarity"] == "dark"
+    assert found.diameter_px == pytest.approx(diameter, rel=0.001)
+    width, height = scene.camera.sensor_px
+    result = figures(match(found.table, truth, diameter, (height, width)), diameter, (height, width))
+    assert result["recall"] >= 0.999 and result["precision"] >= 0.999
+    for axis in ("x", "y"):
+        assert result[f"sigma_over_crlb_robust_{axis}"] <= 1.5
+        assert result[f"sigma_over_crlb_rms_{axis}"] <= 1.5

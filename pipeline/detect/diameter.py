@@ -23,6 +23,18 @@ DIM_GUESS_BOUNDS = (0.75, 1.25)
 dim hard scene (φ = 0.80, D = 40.65 px) the misfit falls steadily to its one minimum across the whole range, at
 40.66 px."""
 
+REFINE_ITERATIONS = 30
+"""Steps of the whole-frame fit at each D tried by :func:`refine_diameter`. A fit stopped before it converges leaves
+a misfit that jumps by several per cent between neighbouring D, and a search settles in one of its dips: on the dense
+back-lit layer (φ = 0.80, first three frames) the search of 10 steps gave D 0.09–0.49 % low, one of 30 steps
+0.04–0.06 % low."""
+
+REFINE_STEP = 0.005
+"""The refinement's three D lie this fraction of D apart: the quick search's D lies within about 0.5 % of the
+minimum."""
+
+REFINE_ROUNDS = 3
+
 
 def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: float = 0.02) -> float:
     """The sphere diameter D in px that fits one frame best, for movies whose D is not known.
@@ -36,8 +48,8 @@ def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: flo
     :data:`DIM_GUESS_BOUNDS` × it, and the fit reads its levels on the frame averaged over a few pixels
     (``averaged_levels``). Then D is the minimum of the fit's mean squared residual
     (:meth:`pipeline.detect.joint_fit.JointFitLocator.misfit`) over that range, by Brent's bounded search
-    (:func:`scipy.optimize.minimize_scalar`) to ``tolerance_px``, with coarser templates (supersample 2) and at most
-    10 steps.
+    (:func:`scipy.optimize.minimize_scalar`) to ``tolerance_px``, with coarser templates (supersample 2) and
+    10 steps (:func:`refine_diameter` takes it further).
 
     Raises
     ------
@@ -79,6 +91,36 @@ def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: flo
     return float(best.x)
 
 
+def refine_diameter(frame: np.ndarray, config: DetectConfig, diameter_px: float) -> float:
+    """D (px) refined from :func:`estimate_diameter`'s ``diameter_px`` on the same frame: the vertex of the parabola
+    through the misfit of the fit in :data:`REFINE_ITERATIONS` steps at D and D (1 ± :data:`REFINE_STEP`), once the
+    middle one is the least (the three move a step towards the least otherwise, at most :data:`REFINE_ROUNDS` times;
+    then the least is taken). The quick search's fits are not converged in a dense layer, and its D may sit in a dip
+    of their misfit; the polarity is decided on the quick search's D, so that the decisions it feeds stay as they
+    were measured."""
+    image = np.ascontiguousarray(frame, dtype=np.float32)
+    step = REFINE_STEP * diameter_px
+    misfits: dict[int, float] = {}
+
+    def misfit(offset: int) -> float:
+        if offset not in misfits:
+            misfits[offset] = quick_misfit(image, config, diameter_px + offset * step, iterations=REFINE_ITERATIONS)
+        return misfits[offset]
+
+    middle = 0
+    for _ in range(REFINE_ROUNDS):
+        left, centre, right = misfit(middle - 1), misfit(middle), misfit(middle + 1)
+        if not np.isfinite(centre):
+            return diameter_px
+        if centre <= min(left, right):
+            curvature = left - 2.0 * centre + right
+            shift = 0.5 * (left - right) / curvature if curvature > 0 else 0.0
+            return float(diameter_px + (middle + shift) * step)
+        middle += -1 if left < right else 1
+    best = min(misfits, key=misfits.get)
+    return float(diameter_px + best * step)
+
+
 DISK_MIN_SPACINGS = 0.5
 """A bright-disk fit of at least this many spacings (:func:`spacing_px`) took the spheres themselves, not a feature
 inside them (a specular highlight gives 0.13–0.16): near close packing, where neighbours touch all round, and where
@@ -109,10 +151,13 @@ def estimated_diameter(frame: np.ndarray, config: DetectConfig) -> tuple[float, 
             return outline, f"the outline of the spheres' mean image; the bright-disk fit gave {disk:.2f} px"
         return (
             disk,
-            f"the bright-disk fit (the spheres lie {spacing:.1f} px apart, too close for an outline of {outline:.1f})",
+            f"{BRIGHT_DISK_FIT} (the spheres lie {spacing:.1f} px apart, too close for an outline of {outline:.1f})",
         )
-    return disk, "the bright-disk fit"
+    return disk, BRIGHT_DISK_FIT
 
+
+BRIGHT_DISK_FIT = "the bright-disk fit"
+"""How :func:`estimated_diameter` says D came from :func:`estimate_diameter` (the start of it)."""
 
 SPACING_TO_DIAMETER = 1.1
 """A first D from the spheres' typical spacing (:func:`spacing_px`): in a dense layer the spacing exceeds D by a few

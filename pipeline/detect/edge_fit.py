@@ -97,13 +97,16 @@ from pipeline.detect.hidden import (
 )
 from pipeline.detect.locator import DETECTION_COLUMNS, Locator
 
-FINE_HALF_WIDTH_PX = 1.0
+FINE_HALF_WIDTH_PX = 1.5
+"""Half width of the annulus of the last step, for a centre whose step before moved it less than
+:data:`FINE_AFTER_STEP_PX`: it holds 94 % of the 2-px annulus's position information (for w = 1.5 px) in three
+quarters of its pixels. The last step's annulus gives the estimate, so its σ is 1/√(that share) of the whole
+annulus's: 1.03 × here, 1.12 × for a half width of 1 px (back-lit, φ = 0.80, 40 frames, D given: robust σ / CRLB
+1.40 at 1 px, 1.28 at 1.5 px, 1.25 at 2 px, for 7 % and 21 % more time than at 1 px). A centre still further off (a
+cap at the frame's edge, a start beside an overlapping neighbour) would see its edge leave so narrow an annulus, and
+keeps the full one."""
 
 FINE_AFTER_STEP_PX = 0.5
-"""Half width of the annulus of the last step, for a centre whose step before moved it less than
-:data:`FINE_AFTER_STEP_PX`: it holds 79 % of the 2-px annulus's position information (for w = 1.5 px) in half its
-pixels. A centre still further off (a cap at the frame's edge, a start beside an
-overlapping neighbour) would see its edge leave so narrow an annulus, and keeps the full one."""
 
 CHORD_TOLERANCE_RADII = 0.5
 """A chord longer or shorter than the circle's by more than this many R runs into an overlapping neighbour (less:

@@ -398,8 +398,14 @@ class JointFitLocator(Locator):
         return float(np.mean(residual**2)) if residual.size else float("inf")
 
 
-def quick_misfit(image: np.ndarray, config: DetectConfig, diameter_px: float, valid: np.ndarray | None = None) -> float:
+def quick_misfit(
+    image: np.ndarray,
+    config: DetectConfig,
+    diameter_px: float,
+    valid: np.ndarray | None = None,
+    iterations: int = 10,
+) -> float:
     """:meth:`JointFitLocator.misfit` of a float32 frame (over its ``valid`` pixels) for spheres of
-    ``diameter_px``, with coarser templates (supersample 2) and at most 10 steps."""
-    trial = dataclasses.replace(config, diameter_px=diameter_px, supersample=2, iterations=min(config.iterations, 10))
+    ``diameter_px``, with coarser templates (supersample 2) and ``iterations`` steps."""
+    trial = dataclasses.replace(config, diameter_px=diameter_px, supersample=2, iterations=iterations)
     return JointFitLocator(trial).misfit(image, valid)

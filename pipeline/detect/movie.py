@@ -22,7 +22,7 @@ from pipeline.config import build, merge, stage_settings, to_mapping
 from pipeline.detect.appearance import Appearance, decide_appearance, decide_polarity, full_scale, inverted
 from pipeline.detect.background import FlatFielded, estimate_illumination, estimate_plate
 from pipeline.detect.config import DetectConfig
-from pipeline.detect.diameter import estimated_diameter
+from pipeline.detect.diameter import BRIGHT_DISK_FIT, estimated_diameter, refine_diameter
 from pipeline.detect.edge_fit import FastLocator
 from pipeline.detect.frame_ops import LEVEL_MEAN_PX, saturation
 from pipeline.detect.locator import COLUMNS, Locator
@@ -339,12 +339,7 @@ def _decide(
     first = appearance.prepare(as_read)
     estimated = config.diameter_px == 0
     if estimated:
-        try:
-            # D again on the frame prepared, unless it is the one the polarity was told on.
-            reused = estimate is not None and not appearance.changes_frames
-            diameter, how = estimate if reused else estimated_diameter(first, config)
-        except ValueError as error:
-            raise InputError(reader.path, f"frame {start}: cannot estimate D ({error}); give --diameter-px") from None
+        diameter, how = estimate
         config = dataclasses.replace(config, diameter_px=diameter)
         notes.append(
             Note(
@@ -556,8 +551,11 @@ def _appearance(
 ) -> tuple[Appearance, tuple[float, str] | None]:
     """How the frames are prepared (:mod:`pipeline.detect.appearance`): the polarity as configured or decided from
     ``frame`` (the first frame as read), and the back-light or uneven plate taken out; and D as estimated on the
-    frame of that polarity, where D is not known. Bright spheres ``clipped_flat`` (more than
-    :data:`~pipeline.detect.quality.MAX_SATURATED_ESTIMATE` of the pixels saturated) are left as read."""
+    frame of that polarity, where D is not known: on the frame prepared, refined there
+    (:func:`pipeline.detect.diameter.refine_diameter`), the back-light or plate taken again for the refined D (taken
+    for a D 0.5 % off, the back-lit φ = 0.80 layer's light cost its y axis 5 % of σ). Bright spheres
+    ``clipped_flat`` (more than :data:`~pipeline.detect.quality.MAX_SATURATED_ESTIMATE` of the pixels saturated) are
+    left as read."""
     start = reader.selection.start
     estimate = None
     try:
@@ -568,13 +566,23 @@ def _appearance(
             dark = config.polarity == "dark"
             if not config.diameter_px:
                 estimate = estimated_diameter(inverted(frame) if dark else frame, config)
+        if not dark and clipped_flat:
+            # The plate's level is read between the spheres, where clipped neighbours' edges now meet.
+            appearance = Appearance(False, None)
+        else:
+            appearance = decide_appearance(frame, config, dark, estimate[0] if estimate else config.diameter_px)
+        if estimate is not None:
+            # D again on the frame prepared, unless it is the one the polarity was told on; refined there, and the
+            # back-light or plate then taken for that D.
+            first = appearance.prepare(frame)
+            diameter, how = estimated_diameter(first, config) if appearance.changes_frames else estimate
+            if how.startswith(BRIGHT_DISK_FIT):
+                diameter = refine_diameter(first, config, diameter)
+                if appearance.changes_frames:
+                    appearance = decide_appearance(frame, config, dark, diameter)
+            estimate = diameter, how
     except ValueError as error:
         raise InputError(reader.path, f"frame {start}: cannot estimate D ({error}); give --diameter-px") from None
-    if not dark and clipped_flat:
-        # The plate's level is read between the spheres, where clipped neighbours' edges now meet.
-        appearance = Appearance(False, None)
-    else:
-        appearance = decide_appearance(frame, config, dark, estimate[0] if estimate else config.diameter_px)
     if appearance.dark:
         low, high = np.percentile(appearance.level, [1, 99])
         if config.polarity != "auto":

@@ -34,6 +34,8 @@ REFINE_STEP = 0.005
 minimum."""
 
 REFINE_ROUNDS = 3
+"""At most this many moves of the three D towards the least misfit: three steps of :data:`REFINE_STEP` cover the quick
+search's spread."""
 
 
 def estimate_diameter(frame: np.ndarray, config: DetectConfig, tolerance_px: float = 0.02) -> float:
@@ -104,7 +106,8 @@ def refine_diameter(frame: np.ndarray, config: DetectConfig, diameter_px: float)
 
     def misfit(offset: int) -> float:
         if offset not in misfits:
-            misfits[offset] = quick_misfit(image, config, diameter_px + offset * step, iterations=REFINE_ITERATIONS)
+            value = quick_misfit(image, config, diameter_px + offset * step, iterations=REFINE_ITERATIONS)
+            misfits[offset] = value if np.isfinite(value) else np.inf
         return misfits[offset]
 
     middle = 0
@@ -114,7 +117,7 @@ def refine_diameter(frame: np.ndarray, config: DetectConfig, diameter_px: float)
             return diameter_px
         if centre <= min(left, right):
             curvature = left - 2.0 * centre + right
-            shift = 0.5 * (left - right) / curvature if curvature > 0 else 0.0
+            shift = 0.5 * (left - right) / curvature if 0 < curvature < np.inf else 0.0
             return float(diameter_px + (middle + shift) * step)
         middle += -1 if left < right else 1
     best = min(misfits, key=misfits.get)

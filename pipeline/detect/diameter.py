@@ -26,8 +26,8 @@ dim hard scene (φ = 0.80, D = 40.65 px) the misfit falls steadily to its one mi
 REFINE_ITERATIONS = 30
 """Steps of the whole-frame fit at each D tried by :func:`refine_diameter`. A fit stopped before it converges leaves
 a misfit that jumps by several per cent between neighbouring D, and a search settles in one of its dips: on the dense
-back-lit layer (φ = 0.80, first three frames) the search of 10 steps gave D 0.09–0.49 % low, one of 30 steps
-0.04–0.06 % low."""
+back-lit layer (φ = 0.80, first three frames) the search of 10 steps gave D 0.09–0.35 % low, of 20 steps 0.07–0.49 %,
+of 30 steps 0.04–0.06 %."""
 
 REFINE_STEP = 0.005
 """The refinement's three D lie this fraction of D apart: the quick search's D lies within about 0.5 % of the
@@ -161,6 +161,17 @@ def estimated_diameter(frame: np.ndarray, config: DetectConfig) -> tuple[float, 
 
 BRIGHT_DISK_FIT = "the bright-disk fit"
 """How :func:`estimated_diameter` says D came from :func:`estimate_diameter` (the start of it)."""
+
+
+def refined_estimate(frame: np.ndarray, config: DetectConfig, estimate: tuple[float, str]) -> tuple[float, str]:
+    """:func:`estimated_diameter`'s ``estimate`` (D in px, how) for ``frame``, its D refined there by
+    :func:`refine_diameter` where it came from the bright-disk fit. An outline's D is kept: the outline is taken
+    where the disk model does not describe the spheres."""
+    diameter, how = estimate
+    if how.startswith(BRIGHT_DISK_FIT):
+        return refine_diameter(frame, config, diameter), how
+    return estimate
+
 
 SPACING_TO_DIAMETER = 1.1
 """A first D from the spheres' typical spacing (:func:`spacing_px`): in a dense layer the spacing exceeds D by a few

@@ -22,7 +22,7 @@ from pipeline.config import build, merge, stage_settings, to_mapping
 from pipeline.detect.appearance import Appearance, decide_appearance, decide_polarity, full_scale, inverted
 from pipeline.detect.background import FlatFielded, estimate_illumination, estimate_plate
 from pipeline.detect.config import DetectConfig
-from pipeline.detect.diameter import BRIGHT_DISK_FIT, estimated_diameter, refine_diameter
+from pipeline.detect.diameter import estimated_diameter, refined_estimate
 from pipeline.detect.edge_fit import FastLocator
 from pipeline.detect.frame_ops import LEVEL_MEAN_PX, saturation
 from pipeline.detect.locator import COLUMNS, Locator
@@ -552,7 +552,7 @@ def _appearance(
     """How the frames are prepared (:mod:`pipeline.detect.appearance`): the polarity as configured or decided from
     ``frame`` (the first frame as read), and the back-light or uneven plate taken out; and D as estimated on the
     frame of that polarity, where D is not known: on the frame prepared, refined there
-    (:func:`pipeline.detect.diameter.refine_diameter`), the back-light or plate taken again for the refined D (taken
+    (:func:`pipeline.detect.diameter.refined_estimate`), the back-light or plate taken again for the refined D (taken
     for a D 0.5 % off, the back-lit φ = 0.80 layer's light cost its y axis 5 % of σ). Bright spheres
     ``clipped_flat`` (more than :data:`~pipeline.detect.quality.MAX_SATURATED_ESTIMATE` of the pixels saturated) are
     left as read."""
@@ -575,12 +575,10 @@ def _appearance(
             # D again on the frame prepared, unless it is the one the polarity was told on; refined there, and the
             # back-light or plate then taken for that D.
             first = appearance.prepare(frame)
-            diameter, how = estimated_diameter(first, config) if appearance.changes_frames else estimate
-            if how.startswith(BRIGHT_DISK_FIT):
-                diameter = refine_diameter(first, config, diameter)
-                if appearance.changes_frames:
-                    appearance = decide_appearance(frame, config, dark, diameter)
-            estimate = diameter, how
+            found = estimated_diameter(first, config) if appearance.changes_frames else estimate
+            estimate = refined_estimate(first, config, found)
+            if appearance.changes_frames and estimate[0] != found[0]:
+                appearance = decide_appearance(frame, config, dark, estimate[0])
     except ValueError as error:
         raise InputError(reader.path, f"frame {start}: cannot estimate D ({error}); give --diameter-px") from None
     if appearance.dark:

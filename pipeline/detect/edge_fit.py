@@ -795,8 +795,18 @@ class FastLocator(Locator):
             raise ValueError(f"a frame of {frame.shape} against a plate map of {self.plate_map.shape}")
         distance = cv2.distanceTransform(inside, cv2.DIST_L2, cv2.DIST_MASK_5)
         dilated = cv2.dilate(distance, self.kernel)
+        # One pixel type for the compiled fit, whatever the movie's: numba compiles the whole chain of kernels under
+        # refine once per type of its arguments (a minute on a fresh install), and float32 holds every 8- and 16-bit
+        # value exactly. The shrunk frame is only compared with its level, so its type changes nothing else.
+        pixels = np.ascontiguousarray(frame, dtype=np.float32)
         search = Search(
-            distance, dilated, CANDIDATE_DEPTH_RADII * self.shrunk_radius, self.separation, self.factor, small, level
+            distance,
+            dilated,
+            CANDIDATE_DEPTH_RADII * self.shrunk_radius,
+            self.separation,
+            self.factor,
+            np.ascontiguousarray(small, dtype=np.float32),
+            level,
         )
         config = self.config
         model = EdgeModel(
@@ -808,7 +818,4 @@ class FastLocator(Locator):
             config.fast_last_stride,
             saturation(frame.dtype),
         )
-        # One pixel type for the compiled fit, whatever the movie's: numba compiles the whole chain of kernels under
-        # refine once per type (a minute on a fresh install), and float32 holds every 8- and 16-bit value exactly.
-        pixels = np.ascontiguousarray(frame, dtype=np.float32)
         return refine(pixels, search, model, plate, top, config.fast_steps, self.area)

@@ -22,10 +22,12 @@ from tests.conftest import ROOT, simulate_truth
 
 @pytest.fixture(scope="session")
 def out_of_plane_movie(tmp_path_factory) -> Path:
-    """Six frames of the small cell with its spheres moving out of the focal plane, rendered to an AVI."""
+    """Six frames of the small cell with its spheres moving out of the focal plane, rendered to an AVI. The layer is
+    compressed past the freezing onset ten times faster than the scene's rate (0.08 s instead of 0.8 s of simulated
+    compression, which is most of the simulation's time): the API and the CLI are compared on it, not its order."""
     folder = tmp_path_factory.mktemp("out_of_plane")
     truth, avi = folder / "truth.h5", folder / "movie.avi"
-    simulate_truth(truth, 6, "--set", "effects.out_of_plane=true")
+    simulate_truth(truth, 6, "--set", "effects.out_of_plane=true", "--set", "run.freezing_rate_per_s=0.5")
     assert main(["render", str(truth), "-o", str(avi), "--quiet", "--no-crlb"]) == 0
     return avi
 

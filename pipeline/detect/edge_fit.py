@@ -796,8 +796,9 @@ class FastLocator(Locator):
         distance = cv2.distanceTransform(inside, cv2.DIST_L2, cv2.DIST_MASK_5)
         dilated = cv2.dilate(distance, self.kernel)
         # One pixel type for the compiled fit, whatever the movie's: numba compiles the whole chain of kernels under
-        # refine once per type of its arguments (a minute on a fresh install), and float32 holds every 8- and 16-bit
-        # value exactly. The shrunk frame is only compared with its level, so its type changes nothing else.
+        # refine once per type of its arguments (the longest compilation of a fresh install), and float32 holds
+        # every 8- and 16-bit value exactly. The shrunk frame is only compared with its level, so its type changes
+        # nothing else.
         pixels = np.ascontiguousarray(frame, dtype=np.float32)
         search = Search(
             distance,

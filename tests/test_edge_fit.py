@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+import pipeline
 from pipeline.cli import main
 from pipeline.detect import FlatFielded, estimate_illumination, estimate_plate, make_locator
 from pipeline.detect.edge_fit import FastLocator
@@ -109,6 +110,48 @@ def test_a_cap_beyond_the_edge_touching_a_sphere_inside_is_fitted_and_spares_it(
     distance, nearest = cKDTree(found).query(np.column_stack([xs, ys]))
     assert len(table) == 3 and len(set(nearest)) == 3, table
     assert distance[0] < 0.05 and distance[1] < 0.005 and distance[2] < 0.005, distance
+
+
+EDGE_PATCH = np.array(
+    [
+        [30.40, 234.50], [54.82, 301.74], [64.74, 259.64], [-26.39, 333.95], [10.85, 315.40], [88.25, 335.49],
+        [9.33, 357.25], [-9.29, 247.78], [106.29, 246.97], [-0.18, 206.95], [20.62, 275.90], [39.38, 193.85],
+        [-19.43, 287.13], [48.13, 342.63], [76.24, 216.83], [95.37, 291.05],
+    ]
+)  # fmt: skip
+"""The spheres near the left edge in frame 746 of the bench's back-lit φ = 0.72 movie (px): the sphere at
+(20.62, 275.90) is 0.29 px from touching the edge, the cap at (−19.43, 287.13) beside it shows about one column."""
+
+
+@pytest.mark.parametrize("noise", [False, True])
+def test_a_cap_showing_a_column_beside_a_sphere_at_the_edge_is_fitted_and_spares_it(noise):
+    # Along the edge the cap's light and the sphere's run together above the half level, and the run was taken for
+    # the sphere's own chord: with the cap left out, the sphere was fitted 1.43 px off (1.57 px with noise), 300 times
+    # its CRLB. The rest of the frame is a lattice 1.08 D apart, the back-lit look's uneven light over all of it.
+    from tests.test_appearance import BACKLIT
+
+    d = small_scene().diameter_px
+    pitch = 1.08 * d
+    lattice = np.array(
+        [
+            (x, y)
+            for row, y in enumerate(np.arange(d / 2, 512 + d / 2, pitch * np.sqrt(3) / 2))
+            for x in np.arange((row % 2) * pitch / 2 + 0.3 * d, 512 + d / 2, pitch)
+        ]
+    )
+    spheres = np.vstack([EDGE_PATCH, lattice[cKDTree(EDGE_PATCH).query(lattice)[0] > 1.05 * d]])
+    quiet = () if noise else ("effects.shot_noise=false", "effects.read_noise=false")
+    camera = Camera(small_scene(*quiet, *BACKLIT))
+    image = camera.digitize(camera.expected(_pairs(spheres[:, 0], spheres[:, 1])), 0)
+    found = pipeline.detect_movie(np.stack([image, image]), diameter_px=d, workers=1)
+    assert found.method == "fast" and found.attrs["polarity"] == "dark"
+    table = found.table[found.table.frame == 0]
+    distance = cKDTree(table[["x", "y"]].to_numpy()).query(spheres)[0]
+    # Every sphere whose edge shows is found once (the one centred 1.3 R beyond the edge does not show).
+    shows = (spheres > -d / 2).all(axis=1) & (spheres < 511 + d / 2).all(axis=1)
+    assert len(table) == shows.sum() and np.all(distance[shows] < 0.5), distance[shows].max()
+    beside, cap = 10, 12
+    assert distance[beside] < 0.02 and distance[cap] < 0.5, (distance[beside], distance[cap])
 
 
 def test_light_no_kept_fit_explains_becomes_a_start():

@@ -44,8 +44,10 @@ pixels instead of the whole frame, and all the work is in compiled loops over th
    starts again from its candidate.
 4. **Hidden spheres.** A sphere whose projection overlaps another's beyond what the candidates separate leaves light
    the fit cannot explain: in the annulus of the sphere that hides it (:func:`overlap_starts`) and in the shrunk
-   frame beyond every fitted disk (:func:`uncovered_starts`). Each such place becomes a start, and it and the spheres
-   it reaches are fitted again; a start that does not fit as well as the frame's spheres is dropped, and the spheres
+   frame beyond every fitted disk (:func:`uncovered_starts`). A cap whose edge shows a pixel or two beside a sphere
+   that reaches the frame's edge leaves light along the border line (:func:`edge_light_starts`). Each such place
+   becomes a start, and it and the spheres it reaches are fitted again; a start that does not fit as well as the
+   frame's spheres (a cap: that does not make the spheres it reaches fit better) is dropped, and the spheres
    refitted beside it go back to their fits before.
 5. **Uncertainty.** ``ep`` = √(σ̂² [(JᵀJ)⁻¹]_xx,yy averaged), σ̂² the residual variance over the annulus.
 
@@ -90,6 +92,7 @@ from pipeline.detect.hidden import (
     HIDDEN_EP_FACTOR,
     HIDDEN_NOISE_FACTOR,
     border_caps,
+    edge_light_starts,
     overlap_starts,
     reached,
     reached_by,
@@ -650,20 +653,28 @@ def _hidden_kept(image, fits, settled, count, converged, radius):  # pragma: no 
     """Which of the spheres found hidden (those after the first ``count`` of ``fits``) are kept: a hidden sphere
     must fit about as well as the frame's others (its ``ep`` is larger, part of its edge being hidden), its middle
     must be bright (a fit that settles in a gap between spheres can match their edges), or, in a cluster, it must
-    make the spheres around it fit better than they did without it (``settled``, the fits before it joined)."""
+    make the spheres around it fit better than they did without it (``settled``, the fits before it joined). A cap
+    beyond the frame's edge (:func:`edge_light_starts`) shows neither its middle nor enough of its edge for its
+    residual and ``ep`` to compare (a sliver of a pixel or two is fitted on the few pixels the model lacks most): it
+    must make the spheres it reaches fit better."""
     keep = converged
     typical_noise = np.median(settled.noise)
     typical_ep = np.median(settled.ep)
     x, y, noise = fits.x, fits.y, fits.noise
+    height, width = image.shape
     for m in range(count, x.shape[0]):
-        bright = disc_mean(image, x[m], y[m], 0.5 * radius) > fits.plate[m] + HIDDEN_BRIGHT_MIDDLE * (
-            fits.peak[m] - fits.plate[m]
-        )
-        if not (keep[m] and bright):
-            keep[m] = False
-            continue
-        if noise[m] <= HIDDEN_NOISE_FACTOR * typical_noise and fits.ep[m] <= HIDDEN_EP_FACTOR * typical_ep:
-            continue
+        if x[m] < 0.0 or x[m] > width - 1 or y[m] < 0.0 or y[m] > height - 1:
+            if not keep[m]:
+                continue
+        else:
+            bright = disc_mean(image, x[m], y[m], 0.5 * radius) > fits.plate[m] + HIDDEN_BRIGHT_MIDDLE * (
+                fits.peak[m] - fits.plate[m]
+            )
+            if not (keep[m] and bright):
+                keep[m] = False
+                continue
+            if noise[m] <= HIDDEN_NOISE_FACTOR * typical_noise and fits.ep[m] <= HIDDEN_EP_FACTOR * typical_ep:
+                continue
         before = after = 0.0
         for n in range(count):
             if reached_by(x, y, n, m, radius) and np.isfinite(noise[n]):
@@ -689,6 +700,11 @@ def _with_hidden(image, model, search, fits, start_x, start_y, plate, top, steps
     )
     hidden_x = np.concatenate((hidden_x, uncovered_x))
     hidden_y = np.concatenate((hidden_y, uncovered_y))
+    edge_x, edge_y = edge_light_starts(
+        image, model.plate_map, fits, keep, radius, model.transparency, model.clip, hidden_x, hidden_y
+    )
+    hidden_x = np.concatenate((hidden_x, edge_x))
+    hidden_y = np.concatenate((hidden_y, edge_y))
     if not hidden_x.shape[0]:
         return fits, keep
     settled = _taken(fits, np.arange(count))

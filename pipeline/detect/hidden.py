@@ -1,5 +1,6 @@
 """The fast method's search for spheres its candidates miss: caps of spheres beyond the frame's edge, spheres whose
-projection another's hides in part (out of the focal plane), and light no fitted sphere explains.
+projection another's hides in part (out of the focal plane), and light no fitted sphere explains, in the frame and
+along its border lines.
 """
 
 from __future__ import annotations
@@ -57,6 +58,18 @@ def _from_line(side, x, y, height, width):  # pragma: no cover - compiled
     if side == 2:
         return x
     return width - 1 - x
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _line_pixel(side, p, height, width):  # pragma: no cover - compiled
+    """The (x, y) pixel ``p`` along the frame's top (``side`` 0), bottom (1), left (2) or right (3) line."""
+    if side == 0:
+        return p, 0
+    if side == 1:
+        return p, height - 1
+    if side == 2:
+        return 0, p
+    return width - 1, p
 
 
 @numba.njit(nogil=True, cache=True, fastmath=FASTMATH)
@@ -302,6 +315,127 @@ def uncovered_starts(small, level, factor, x, y, keep, taken_x, taken_y, radius)
         if not close:
             found_x.append(px)
             found_y.append(py)
+    return np.array(found_x, dtype=np.float64), np.array(found_y, dtype=np.float64)
+
+
+EDGE_LIGHT_CONTRAST = 0.25
+"""Light along the frame's border line that the fits leave unexplained, above this fraction of the spheres' contrast
+(and :data:`EDGE_LIGHT_NOISES` times their annulus residual), over at least :data:`EDGE_LIGHT_PIXELS` pixels, is a
+cap's that the runs above the half level missed (:func:`edge_light_starts`)."""
+EDGE_LIGHT_NOISES = 3.0
+EDGE_LIGHT_PIXELS = 3
+EDGE_LIGHT_THROUGH = 0.2
+"""Pixels of the line whose light the fitted spheres let through less than this tell little of a cap's opacity."""
+EDGE_LIGHT_OPACITY = 0.98
+"""The most opacity a cap's start is placed by: one more opaque on the line lies deeper than the table resolves."""
+
+
+@numba.njit(nogil=True, cache=True, fastmath=FASTMATH)
+def edge_light_starts(image, plate_map, fits, keep, radius, transparency, clip, taken_x, taken_y):
+    # pragma: no cover - compiled
+    """Starts for caps beyond the frame's edge whose light along the border line no kept fit explains.
+
+    :func:`border_caps` finds a cap by its run above the half level along the line, and takes a run for a sphere
+    inside when that sphere reaches the line near the run. A cap whose edge shows a pixel or two beside such a
+    sphere lifts its run, and is lost to it: left out of the model, its light pulls the sphere beside it by pixels,
+    not hundredths. Here each line pixel is modelled as the kept fits composited over the plate of
+    the nearest, B m, A_n α_n + (1 − α_n) C (:mod:`pipeline.detect.edge_fit`), and a run of light above it
+    (:data:`EDGE_LIGHT_CONTRAST`, :data:`EDGE_LIGHT_NOISES`, :data:`EDGE_LIGHT_PIXELS`; none reaching the line's end)
+    is a cap's. The light a cap adds is (A − B) α_cap T, T what the fits let through; so its largest opacity on the
+    line, read back through the opacity table, gives how far beyond the line its centre lies, and the opacity-weighted
+    mean of the run where it is clear (:data:`EDGE_LIGHT_THROUGH`) where along it. A start within 0.7 D of a kept
+    centre, or within 0.6 D of a start ``taken`` already or of another, is left out."""
+    x, y, peak, plates, sizes, _, noise = fits
+    kept = np.flatnonzero(keep)
+    found_x = []
+    found_y = []
+    if kept.shape[0] == 0:
+        return np.array(found_x, dtype=np.float64), np.array(found_y, dtype=np.float64)
+    height, width = image.shape
+    textured = plate_map.shape[0] == height and plate_map.shape[1] == width
+    contrast = np.median(peak[kept] - plates[kept])
+    if not contrast > 0.0:
+        return np.array(found_x, dtype=np.float64), np.array(found_y, dtype=np.float64)
+    threshold = max(EDGE_LIGHT_CONTRAST * contrast, EDGE_LIGHT_NOISES * np.median(noise[kept]))
+    scale = 1.0 / TABLE_STEP_PX2
+    end = float(transparency.shape[0] - 2)
+    reach = radius / math.sqrt(sizes[kept].min()) + TRANSMITTANCE_REACH_PX[1]
+    known2 = (KNOWN_SPHERE_RADII * radius) ** 2
+    apart2 = (HIDDEN_APART_RADII * radius) ** 2
+    for side in range(4):
+        length = width if side < 2 else height
+        reaching = np.zeros(kept.shape[0], dtype=np.bool_)
+        for k in range(kept.shape[0]):
+            reaching[k] = abs(_from_line(side, x[kept[k]], y[kept[k]], height, width)) < reach
+        near = kept[reaching]
+        if near.shape[0] == 0:
+            continue
+        residual = np.zeros(length)
+        through = np.ones(length)
+        local = np.zeros(length)
+        for p in range(length):
+            px, py = _line_pixel(side, p, height, width)
+            nearest = near[0]
+            closest = np.inf
+            for m in near:
+                d2 = (x[m] - px) ** 2 + (y[m] - py) ** 2
+                if d2 < closest:
+                    nearest, closest = m, d2
+            plate = plates[nearest] * (plate_map[py, px] if textured else 1.0)
+            light = plate
+            passed = 1.0
+            for m in near:
+                u = min(((x[m] - px) ** 2 + (y[m] - py) ** 2) * sizes[m] * scale, end)
+                i = int(u)
+                t = transparency[i] + (transparency[i + 1] - transparency[i]) * (u - i)
+                light = peak[m] * (1.0 - t) + t * light
+                passed *= t
+            residual[p] = image[py, px] - light if image[py, px] < clip else 0.0
+            through[p] = passed
+            local[p] = peak[nearest] - plate
+        p = 0
+        while p < length:
+            if residual[p] <= threshold:
+                p += 1
+                continue
+            first = p
+            while p < length and residual[p] > threshold:
+                p += 1
+            if first == 0 or p == length or p - first < EDGE_LIGHT_PIXELS:
+                continue
+            weight = along = opacity = 0.0
+            for q in range(first, p):
+                if through[q] < EDGE_LIGHT_THROUGH or not local[q] > 0.0:
+                    continue
+                a = min(residual[q] / (local[q] * through[q]), EDGE_LIGHT_OPACITY)
+                weight += a
+                along += a * q
+                opacity = max(opacity, a)
+            if weight <= 0.0:
+                continue
+            i = 0
+            while i < transparency.shape[0] - 1 and transparency[i] < 1.0 - opacity:
+                i += 1
+            depth = math.sqrt(i * TABLE_STEP_PX2)
+            middle = along / weight
+            if side == 0:
+                cx, cy = middle, -depth
+            elif side == 1:
+                cx, cy = middle, height - 1 + depth
+            elif side == 2:
+                cx, cy = -depth, middle
+            else:
+                cx, cy = width - 1 + depth, middle
+            close = False
+            for m in kept:
+                close |= (x[m] - cx) ** 2 + (y[m] - cy) ** 2 < known2
+            for n in range(taken_x.shape[0]):
+                close |= (taken_x[n] - cx) ** 2 + (taken_y[n] - cy) ** 2 < apart2
+            for n in range(len(found_x)):
+                close |= (found_x[n] - cx) ** 2 + (found_y[n] - cy) ** 2 < apart2
+            if not close:
+                found_x.append(cx)
+                found_y.append(cy)
     return np.array(found_x, dtype=np.float64), np.array(found_y, dtype=np.float64)
 
 

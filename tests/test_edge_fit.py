@@ -112,24 +112,44 @@ def test_a_cap_beyond_the_edge_touching_a_sphere_inside_is_fitted_and_spares_it(
     assert distance[0] < 0.05 and distance[1] < 0.005 and distance[2] < 0.005, distance
 
 
-EDGE_PATCH = np.array(
-    [
-        [30.40, 234.50], [54.82, 301.74], [64.74, 259.64], [-26.39, 333.95], [10.85, 315.40], [88.25, 335.49],
-        [9.33, 357.25], [-9.29, 247.78], [106.29, 246.97], [-0.18, 206.95], [20.62, 275.90], [39.38, 193.85],
-        [-19.43, 287.13], [48.13, 342.63], [76.24, 216.83], [95.37, 291.05],
-    ]
-)  # fmt: skip
-"""The spheres near the left edge in frame 746 of the bench's back-lit φ = 0.72 movie (px): the sphere at
-(20.62, 275.90) is 0.29 px from touching the edge, the cap at (−19.43, 287.13) beside it shows about one column."""
+EDGE_PATCHES = {
+    "a cap showing a column": (
+        [
+            [30.40, 234.50], [54.82, 301.74], [64.74, 259.64], [-26.39, 333.95], [10.85, 315.40], [88.25, 335.49],
+            [9.33, 357.25], [-9.29, 247.78], [106.29, 246.97], [-0.18, 206.95], [20.62, 275.90], [39.38, 193.85],
+            [-19.43, 287.13], [48.13, 342.63], [76.24, 216.83], [95.37, 291.05],
+        ],
+        10,
+        12,
+    ),
+    "a cap whose candidate the chords move inside": (
+        [
+            [-14.52, 340.38], [-22.83, 450.17], [-35.43, 375.77], [-12.86, 410.20], [18.99, 448.72], [24.72, 392.70],
+            [43.62, 356.18], [54.85, 428.01], [88.73, 347.90], [74.81, 386.99], [99.22, 467.26], [106.11, 426.59],
+            [55.37, 470.06],
+        ],
+        5,
+        3,
+    ),
+}  # fmt: skip
+"""Spheres near the left edge of the bench's back-lit φ = 0.72 movie (px), with the index of a sphere beside a cap
+beyond the edge and of the cap. Frame 746: the sphere at (20.62, 275.90) is 0.29 px from touching the edge, and the
+cap at (−19.43, 287.13) shows about one column. Frame 347: the cap at (−12.86, 410.20), 0.63 R beyond the edge."""
 
 
 @pytest.mark.parametrize("noise", [False, True])
-def test_a_cap_showing_a_column_beside_a_sphere_at_the_edge_is_fitted_and_spares_it(noise):
-    # Along the edge the cap's light and the sphere's run together above the half level, and the run was taken for
-    # the sphere's own chord: with the cap left out, the sphere was fitted 1.43 px off (1.57 px with noise), 300 times
-    # its CRLB. The rest of the frame is a lattice 1.08 D apart, the back-lit look's uneven light over all of it.
+@pytest.mark.parametrize("case", list(EDGE_PATCHES))
+def test_a_cap_beyond_the_edge_is_fitted_and_spares_the_sphere_beside_it(case, noise):
+    # "a cap showing a column": along the edge the cap's light and the sphere's run together above the half level,
+    # and the run was taken for the sphere's own chord; with the cap left out, the sphere was fitted 1.43 px off
+    # (1.57 px with noise), 300 times its CRLB. "a cap whose candidate the chords move inside": the chords moved the
+    # cap's candidate, on the edge, 4.8 px inside, where it was fitted as a second sphere between the cap and its
+    # neighbour (15 px off the cap, the neighbour 0.15 px off). The rest of the frame is a lattice 1.08 D apart; the
+    # back-lit look's uneven light lies over all of it.
     from tests.test_appearance import BACKLIT
 
+    patch, beside, cap = EDGE_PATCHES[case]
+    patch = np.array(patch)
     d = small_scene().diameter_px
     pitch = 1.08 * d
     lattice = np.array(
@@ -139,7 +159,7 @@ def test_a_cap_showing_a_column_beside_a_sphere_at_the_edge_is_fitted_and_spares
             for x in np.arange((row % 2) * pitch / 2 + 0.3 * d, 512 + d / 2, pitch)
         ]
     )
-    spheres = np.vstack([EDGE_PATCH, lattice[cKDTree(EDGE_PATCH).query(lattice)[0] > 1.05 * d]])
+    spheres = np.vstack([patch, lattice[cKDTree(patch).query(lattice)[0] > 1.05 * d]])
     quiet = () if noise else ("effects.shot_noise=false", "effects.read_noise=false")
     camera = Camera(small_scene(*quiet, *BACKLIT))
     image = camera.digitize(camera.expected(_pairs(spheres[:, 0], spheres[:, 1])), 0)
@@ -147,10 +167,9 @@ def test_a_cap_showing_a_column_beside_a_sphere_at_the_edge_is_fitted_and_spares
     assert found.method == "fast" and found.attrs["polarity"] == "dark"
     table = found.table[found.table.frame == 0]
     distance = cKDTree(table[["x", "y"]].to_numpy()).query(spheres)[0]
-    # Every sphere whose edge shows is found once (the one centred 1.3 R beyond the edge does not show).
+    # Every sphere whose edge shows is found once (those centred more than R beyond the edge do not show).
     shows = (spheres > -d / 2).all(axis=1) & (spheres < 511 + d / 2).all(axis=1)
     assert len(table) == shows.sum() and np.all(distance[shows] < 0.5), distance[shows].max()
-    beside, cap = 10, 12
     assert distance[beside] < 0.02 and distance[cap] < 0.5, (distance[beside], distance[cap])
 
 

@@ -619,7 +619,7 @@ def _candidate_fits(image, model, search, plate, top, steps):  # pragma: no cove
     candidate_x, candidate_y = xs.copy(), ys.copy()
     chord_starts(image, xs, ys, half, radius, 2)
     held = keep_apart(xs, ys, candidate_x, candidate_y, radius)
-    cap_x, cap_y = border_caps(image, xs, ys, half, radius)
+    cap_x, cap_y = border_caps(image, xs, ys, candidate_x, candidate_y, half, radius)
     fits = _new_fits(np.concatenate((xs, cap_x)), np.concatenate((ys, cap_y)), top, plate)
     count = fits.x.shape[0]
     start_x = fits.x.copy()

@@ -73,17 +73,19 @@ def _line_pixel(side, p, height, width):  # pragma: no cover - compiled
 
 
 @numba.njit(nogil=True, cache=True, fastmath=FASTMATH)
-def border_caps(image, xs, ys, half, radius):  # pragma: no cover - compiled
+def border_caps(image, xs, ys, candidate_x, candidate_y, half, radius):  # pragma: no cover - compiled
     """Centres of spheres beyond the frame's edge whose caps show on it and that no (x, y) accounts for.
 
     Along each of the frame's four border lines, a run above ``half`` of half-length L is the chord of a circle of
     radius R at depth √(R² − L²) from the line, inside or outside the frame; a run with no centre near either place is
     a cap of a sphere outside. Only a centre less than R from the line accounts for a run as its own chord: a sphere
     wholly inside that touches a cap beyond the edge lies near the cap's mirror image.
-    Runs reaching a corner or longer than a diameter (touching caps) are left out. A candidate in ``xs``, ``ys`` on or
-    beyond the line (:data:`BORDER_START_RADII`) within R of a cap's centre outside is that cap's, and moves there (in
-    place): the chords place a cap badly, each along its row or column through a centre that may be far off, or not
-    at all where the cap touches the sphere inside it (no half-level crossing between them). A candidate on the line
+    Runs reaching a corner or longer than a diameter (touching caps) are left out. A start in ``xs``, ``ys`` within R
+    of a cap's centre outside whose candidate (``candidate_x``, ``candidate_y``, where the chords started from) or
+    itself lies on or beyond the line (:data:`BORDER_START_RADII`) is that cap's, and moves there (in place): the
+    chords place a cap badly, each along its row or column through a centre that may be far off (they moved a cap's
+    candidate on the line 4.8 px inside, where it was fitted as a second sphere beside the cap), or not at all where
+    the cap touches the sphere inside it (no half-level crossing between them). A candidate on the line
     within R/2 of the centre inside still takes the run for its own chord: a cap less than R/2 deep stays where the
     chords left it.
     """
@@ -128,7 +130,8 @@ def border_caps(image, xs, ys, half, radius):  # pragma: no cover - compiled
                             break
                         off = (xs[m] - outside_x) ** 2 + (ys[m] - outside_y) ** 2
                         beside |= off < tolerance2
-                        if reach < BORDER_START_RADII * radius and off < radius * radius:
+                        on_line = min(reach, _from_line(side, candidate_x[m], candidate_y[m], height, width))
+                        if on_line < BORDER_START_RADII * radius and off < radius * radius:
                             own = m
                     if not chord_of:
                         if own >= 0:

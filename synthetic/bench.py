@@ -30,6 +30,7 @@ load from other processes on a shared machine hits the anchor and the measuremen
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import math
 import os
@@ -54,7 +55,7 @@ from scipy.spatial import cKDTree
 from pipeline import __version__
 from pipeline.config import build, defaults_folder, read_toml, stage_settings
 from pipeline.detect import DetectConfig, detect_movie, make_locator, plan_detection
-from pipeline.detect.spot import bandpass, candidates, centroids
+from pipeline.detect.spot import SpotLocator, bandpass, candidates, centroids
 from pipeline.errors import InputError
 from pipeline.link import LinkConfig, Linking, Tracker, frames_of, link_detections
 from pipeline.metrics import MetricsConfig, Window, measure, voronoi_cells
@@ -1060,7 +1061,48 @@ def bench_colloids(repeats: int, grainpipe: Sequence[str], trackpy: Any) -> list
             accounts,
         ),
         colloid_background(grey, found["grainpipe"], reference, [t[["x", "y"]].to_numpy() for t in exact]),
+        colloid_thresholds([prepare(frame) for frame in frames], plan.locator, reference),
     ]
+
+
+COLLOID_THRESHOLD_FACTORS = (1.0, 0.5, 0.25, 0.0)
+"""The spot method's mass threshold (Otsu's on the first frame) scaled by these, for the bulk-water frames."""
+
+
+def colloid_thresholds(frames: list[np.ndarray], locator: SpotLocator, reference: pd.DataFrame) -> Table:
+    """trackpy's walkthrough answer against the spot method's with its mass threshold lowered
+    (:data:`COLLOID_THRESHOLD_FACTORS`, 0: every candidate): how much of trackpy's list a lower threshold reaches, and
+    what it adds."""
+    if not isinstance(locator, SpotLocator):
+        raise TypeError(f"the bulk-water frames are fitted with {type(locator).__name__}, not the spot method")
+    rows = []
+    for factor in COLLOID_THRESHOLD_FACTORS:
+        lowered = copy.copy(locator)
+        lowered.min_mass = factor * locator.min_mass
+        found = pd.concat(
+            [
+                pd.DataFrame({"frame": index, "x": table[:, 0], "y": table[:, 1]})
+                for index, table in enumerate(lowered.locate_array(frame) for frame in frames)
+            ],
+            ignore_index=True,
+        )
+        agreement = colloid_agreement(found, reference)
+        rows.append(
+            {
+                "mass threshold": f"{factor:g} × Otsu's ({lowered.min_mass:.1f})",
+                "features per frame": len(found) / len(frames),
+                "trackpy's within 1 px": agreement["theirs_matched"],
+                "ours within 1 px of trackpy's": agreement["ours_matched"],
+            }
+        )
+    return Table(
+        "detect_colloids_threshold",
+        "Real colloids: trackpy's walkthrough answer against the spot method's with its mass threshold lowered",
+        pd.DataFrame(rows),
+        note="The spot locator of grainpipe detect given nothing, its threshold scaled; 0 keeps every local maximum "
+        "of the band-pass. trackpy's features that no threshold reaches lie where no centroid of the exactly "
+        "band-passed frame settles within 1 px of them (detect_colloids_background).",
+    )
 
 
 def exact_bandpass(grey: np.ndarray) -> np.ndarray:

@@ -143,7 +143,7 @@ def test_a_cap_beyond_the_edge_is_fitted_and_spares_the_sphere_beside_it(case, n
     # "a cap showing a column": along the edge the cap's light and the sphere's run together above the half level,
     # and the run was taken for the sphere's own chord; with the cap left out, the sphere was fitted 1.43 px off
     # (1.58 px with noise), 300 times its CRLB. "a cap whose candidate the chords move inside": the chords moved the
-    # cap's candidate, on the edge, 4.8 px inside, where it was fitted as a second sphere beside the cap found along
+    # cap's candidate, on the edge, to 4.3 px inside, where it was fitted as a second sphere beside the cap found along
     # the edge; the one kept of the two lay 18 px from the cap's centre, and the neighbour 0.09 px off (0.13 px with
     # noise). The rest of the frame is a lattice 1.08 D apart; the back-lit look's uneven light lies over all of it.
     from tests.test_appearance import BACKLIT

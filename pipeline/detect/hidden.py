@@ -84,9 +84,9 @@ def border_caps(image, xs, ys, candidate_x, candidate_y, half, radius):  # pragm
     of a cap's centre outside whose candidate (``candidate_x``, ``candidate_y``, where the chords started from) or
     itself lies on or beyond the line (:data:`BORDER_START_RADII`) is that cap's, and moves there (in place): the
     chords place a cap badly, each along its row or column through a centre that may be far off (they moved a cap's
-    candidate on the line 4.8 px inside, where it was fitted as a second sphere beside the cap), or not at all where
-    the cap touches the sphere inside it (no half-level crossing between them). A candidate on the line
-    within R/2 of the centre inside still takes the run for its own chord: a cap less than R/2 deep stays where the
+    candidate on the line to 4.3 px inside it, where it was fitted as a second sphere beside the cap), or not at all
+    where the cap touches the sphere inside it (no half-level crossing between them). A candidate on the line within
+    R/2 of the centre inside still takes the run for its own chord: a cap less than R/2 deep stays where the
     chords left it.
     """
     height, width = image.shape

@@ -46,6 +46,9 @@ KNOWN_SPHERE_RADII = 1.4
 """A start within 0.7 D (1.4 R) of a known sphere is that sphere's own light, not a hidden one."""
 HIDDEN_APART_RADII = 1.2
 """Two starts for hidden spheres at least 0.6 D (1.2 R) apart, the closest separation of candidates."""
+EVERY_ROW = np.int64(1)
+"""The row stride of an annulus read whole (:func:`gather`); a numpy integer, because numba compiles a kernel called
+with a literal constant once more for that constant."""
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
@@ -192,7 +195,7 @@ def overlap_starts(image, plate_map, fits, keep, radius, transparency, clip):
             radius,
             FIT_HALF_WIDTH_PX,
             transparency,
-            1,
+            EVERY_ROW,
             clip,
             buffers,
         )

@@ -9,7 +9,8 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from importlib import import_module
 from pathlib import Path
@@ -67,6 +68,39 @@ def say_notes(notes: Iterable[Any], args: argparse.Namespace) -> None:
         return
     for note in notes:
         print(f"note: {note.text}", file=sys.stderr)
+
+
+@contextmanager
+def compile_note(args: argparse.Namespace) -> Iterator[None]:
+    """Within it, say once on standard error that grainpipe's compiled kernels are being compiled, when numba
+    compiles the first of them: after an install or an upgrade the first detection waits for that, once, and a user
+    should know the wait is not the movie's. Numba's compile event fires only for a real compilation, never for a
+    kernel loaded from its cache. Like a progress bar, the note is for a terminal and never with ``--quiet``: a
+    script or a log sees a refused movie's one line only."""
+    if args.quiet or not sys.stderr.isatty():
+        yield
+        return
+    from numba.core import event
+
+    class FirstCompile(event.Listener):
+        said = False
+
+        def on_start(self, occurrence: event.Event) -> None:
+            dispatcher = occurrence.data["dispatcher"]
+            if not self.said and dispatcher.py_func.__module__.startswith("pipeline."):
+                self.said = True
+                print(
+                    "note: compiling the fits for this machine, once after installing (a minute or two); later runs "
+                    "load them from numba's cache",
+                    file=sys.stderr,
+                    flush=True,
+                )
+
+        def on_end(self, occurrence: event.Event) -> None:
+            return None
+
+    with event.install_listener("numba:compile", FirstCompile()):
+        yield
 
 
 def progress_of(args: argparse.Namespace, desc: str) -> Callable[[Iterable, int | None], Iterable]:

@@ -16,7 +16,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from pipeline.command import Command, output_path, progress_of, say_notes, settings_of
+from pipeline.command import Command, compile_note, output_path, progress_of, say_notes, settings_of
 from pipeline.config import to_mapping, to_toml
 from pipeline.errors import InputError
 from pipeline.parallel import default_workers
@@ -150,36 +150,37 @@ def _detect_into(target: Path, args: argparse.Namespace, settings: dict, source:
     if args.workers is not None and args.workers < 1:
         raise InputError("--workers", f"must be at least 1, not {args.workers}")
     frames, region = parse_frames(args.frames), parse_region(args.region)
-    plan = plan_detection(
-        args.movie,
-        settings,
-        method=args.method,
-        diameter_px=args.diameter_px,
-        frames=frames,
-        region=region,
-        source=source,
-        look_check=not args.quiet,
-        fps=args.fps,
-    )
-    with plan.movie:
-        say_notes(plan.notes, args)
-        fingerprint = file_fingerprint(args.movie) if Path(args.movie).is_file() else {}
-        config_toml = to_toml(to_mapping(plan.config))
-        partial = PartialDetection(target, {**plan.attrs, **fingerprint, "config": config_toml})
-        done: list = []
-        if getattr(args, "resume", False):
-            done, plan.detected_frames, plan.detected_rows = partial.resumed()
-            if not args.quiet:
-                print(f"note: resuming after frame {plan.detected_frames} of the selection", file=sys.stderr)
-        elif partial.start() and not args.quiet:
-            print(
-                f"note: the chunks an interrupted detection left in {partial.folder} were removed and detection "
-                "starts again (--resume continues an interrupted detection)",
-                file=sys.stderr,
-            )
-        fresh = plan.chunks(args.workers, progress_of(args, "detect"), skip=plan.detected_frames)
-        chunks = itertools.chain(done, committed(fresh, partial, lambda: plan.detected_frames))
-        detect_into(plan, target, chunks, fingerprint)
+    with compile_note(args):
+        plan = plan_detection(
+            args.movie,
+            settings,
+            method=args.method,
+            diameter_px=args.diameter_px,
+            frames=frames,
+            region=region,
+            source=source,
+            look_check=not args.quiet,
+            fps=args.fps,
+        )
+        with plan.movie:
+            say_notes(plan.notes, args)
+            fingerprint = file_fingerprint(args.movie) if Path(args.movie).is_file() else {}
+            config_toml = to_toml(to_mapping(plan.config))
+            partial = PartialDetection(target, {**plan.attrs, **fingerprint, "config": config_toml})
+            done: list = []
+            if getattr(args, "resume", False):
+                done, plan.detected_frames, plan.detected_rows = partial.resumed()
+                if not args.quiet:
+                    print(f"note: resuming after frame {plan.detected_frames} of the selection", file=sys.stderr)
+            elif partial.start() and not args.quiet:
+                print(
+                    f"note: the chunks an interrupted detection left in {partial.folder} were removed and detection "
+                    "starts again (--resume continues an interrupted detection)",
+                    file=sys.stderr,
+                )
+            fresh = plan.chunks(args.workers, progress_of(args, "detect"), skip=plan.detected_frames)
+            chunks = itertools.chain(done, committed(fresh, partial, lambda: plan.detected_frames))
+            detect_into(plan, target, chunks, fingerprint)
     partial.discard()
     if plan.broken:
         problem = (

@@ -113,3 +113,33 @@ def test_a_movie_opencv_cannot_open_gives_one_line_and_no_opencv_warning(tmp_pat
     assert done.returncode == 2
     assert done.stderr.count("\n") == 1 and message in done.stderr and str(movie) in done.stderr
     assert not (tmp_path / "r.h5").exists()
+
+
+def _kernel_of(module: str):
+    """A fresh compiled kernel that numba sees as defined in ``module`` (never cached: no ``cache=True``)."""
+    import numba
+
+    def twice(value):
+        return 2 * value
+
+    twice.__module__ = module
+    return numba.njit(twice)
+
+
+@pytest.mark.parametrize("quiet, terminal", [(False, True), (True, True), (False, False)])
+def test_the_first_compilation_of_a_kernel_is_said_once_on_a_terminal(capsys, monkeypatch, quiet, terminal):
+    import argparse
+
+    from pipeline.command import compile_note
+
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: terminal)
+    outside, kernel = _kernel_of("elsewhere"), _kernel_of("pipeline.probe")
+    with compile_note(argparse.Namespace(quiet=quiet)):
+        assert outside(1) == 2
+        said_before = capsys.readouterr().err
+        assert kernel(1) == 2 and kernel(1.5) == 3.0  # two compilations of a grainpipe kernel
+    assert said_before == ""
+    said = capsys.readouterr().err.splitlines()
+    assert said == ([said[0]] if terminal and not quiet else []) and all("compiling" in line for line in said)
+    assert kernel(2j) == 4j  # outside the context: nothing said
+    assert capsys.readouterr().err == ""

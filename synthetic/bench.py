@@ -1273,15 +1273,16 @@ def _detect_accuracy(frames: int, phis: Sequence[float], folder: Path, defaults:
     )
 
 
-def timed_command(command: Sequence[str]) -> tuple[float, float]:
-    """Wall seconds and peak resident memory (MB) of one command run to its end; a failure is an error.
+def timed_command(command: Sequence[str], env: dict[str, str] | None = None) -> tuple[float, float]:
+    """Wall seconds and peak resident memory (MB) of one command run to its end (in the environment ``env``, or
+    this process's); a failure is an error.
 
     The peak is the child's ``VmHWM`` read from ``/proc`` every few milliseconds while it runs (``ru_maxrss`` of a
     child would not do: Linux carries the parent's peak across ``fork`` and ``exec``); NaN where ``/proc`` is not."""
     status = Path("/proc")
     errors = tempfile.TemporaryFile()
     started = time.perf_counter()
-    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=errors)
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=errors, env=env)
     peak_kb = math.nan
     while process.poll() is None:
         try:
@@ -1314,6 +1315,9 @@ def chain_movie(frames: int, folder: Path) -> tuple[Path, float]:
 
 LONG_MOVIE_FRAMES = 840
 """Movies longer than this are timed once, through ``grainpipe run`` with D given only."""
+FIRST_RUN = "grainpipe run, D estimated, the first run after installing (numba's cache empty)"
+"""The chain's row for the one-second movie run with nothing compiled yet: the kernels' compilation is a user's
+first wait, once after installing."""
 
 
 def bench_chain(repeats: int, lengths: Sequence[int], grainpipe: Sequence[str]) -> list[Table]:
@@ -1322,8 +1326,8 @@ def bench_chain(repeats: int, lengths: Sequence[int], grainpipe: Sequence[str]) 
     ``grainpipe run`` (detect → link → metrics in one process), with D given and estimated, and the three commands
     one after the other, against the raw decode of the same file in this process (the anchor) and the camera's
     840 frames/s; with each command's peak memory (movies longer than :data:`LONG_MOVIE_FRAMES`: ``grainpipe run``
-    with D given, once). ``grainpipe`` is the command line to time (another install's
-    ``grainpipe`` executable, to compare)."""
+    with D given, once), and the one-second movie's first run after installing (:data:`FIRST_RUN`). ``grainpipe`` is
+    the command line to time (another install's ``grainpipe`` executable, to compare)."""
     start_rows = []
     for label, arguments in (("grainpipe --help", ["--help"]), ("grainpipe detect --help", ["detect", "--help"])):
         runs = [timed_command([*grainpipe, *arguments]) for _ in range(repeats)]
@@ -1362,11 +1366,15 @@ def bench_chain(repeats: int, lengths: Sequence[int], grainpipe: Sequence[str]) 
                     "peak memory (MB)": np.nan,
                 }
             )
+            if frames == min(lengths, key=lambda n: abs(n - 840)):
+                commands[FIRST_RUN] = commands["grainpipe run, D estimated"]
             for label, steps in commands.items():
                 walls, peaks = [], []
                 for _ in range(1 if long else repeats):
                     run_file.unlink(missing_ok=True)
-                    measured = [timed_command(step) for step in steps]
+                    with tempfile.TemporaryDirectory() as empty:
+                        env = {**os.environ, "NUMBA_CACHE_DIR": empty} if label == FIRST_RUN else None
+                        measured = [timed_command(step, env) for step in steps]
                     walls.append(sum(wall for wall, _ in measured))
                     peaks.append(max(peak for _, peak in measured))
                 wall = statistics.median(walls)

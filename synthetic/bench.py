@@ -1366,7 +1366,7 @@ def bench_chain(repeats: int, lengths: Sequence[int], grainpipe: Sequence[str]) 
                     "peak memory (MB)": np.nan,
                 }
             )
-            if frames == min(lengths, key=lambda n: abs(n - 840)):
+            if not long and frames == min(lengths, key=lambda n: abs(n - 840)):
                 commands[FIRST_RUN] = commands["grainpipe run, D estimated"]
             for label, steps in commands.items():
                 walls, peaks = [], []

@@ -1,4 +1,9 @@
-"""What the compiled kernels are compiled with."""
+"""What the compiled kernels are compiled with.
+
+An integer constant passed to a kernel from another kernel is a numpy integer (``np.int64``), not a Python one:
+numba types a Python literal as that one value and compiles the kernel once more for it, seconds of a fresh
+install's first run for a kernel such as :func:`pipeline.detect.edge_fit.fit_edges`.
+"""
 
 FASTMATH = {"nnan", "ninf", "nsz", "arcp", "contract", "afn"}
 """LLVM's fast-math flags without ``reassoc``, for numba's ``fastmath=`` (a set, as numba requires).

@@ -30,6 +30,7 @@ load from other processes on a shared machine hits the anchor and the measuremen
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import dataclasses
 import math
@@ -1372,8 +1373,8 @@ def bench_chain(repeats: int, lengths: Sequence[int], grainpipe: Sequence[str]) 
                 walls, peaks = [], []
                 for _ in range(1 if long else repeats):
                     run_file.unlink(missing_ok=True)
-                    with tempfile.TemporaryDirectory() as empty:
-                        env = {**os.environ, "NUMBA_CACHE_DIR": empty} if label == FIRST_RUN else None
+                    with tempfile.TemporaryDirectory() if label == FIRST_RUN else contextlib.nullcontext() as empty:
+                        env = None if empty is None else {**os.environ, "NUMBA_CACHE_DIR": empty}
                         measured = [timed_command(step, env) for step in steps]
                     walls.append(sum(wall for wall, _ in measured))
                     peaks.append(max(peak for _, peak in measured))

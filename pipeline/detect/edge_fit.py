@@ -125,9 +125,8 @@ HIDDEN_BRIGHT_MIDDLE = 0.75
 """A sphere found hidden must be brighter in its middle (within R/2) than its plate by this fraction of its
 contrast: a fit that settles in a gap between spheres can match their edges, not their light."""
 HELD_STEPS = np.int64(4)
-"""Further Gauss–Newton steps for the spheres whose start went back to its candidate (:func:`keep_apart`). A numpy
-integer, not a Python one: numba compiles a kernel called with a literal constant once more for that constant's
-value, and :func:`fit_edges` is the longest compilation of a fresh install."""
+"""Further Gauss–Newton steps for the spheres whose start went back to its candidate (:func:`keep_apart`); a numpy
+integer (:mod:`pipeline.compiled`)."""
 
 CAP_LEVELS_REACH_DIAMETERS = 2.0
 """A cap takes the peak and plate of the nearest sphere wholly inside the frame within this many D (none: it fits

@@ -47,8 +47,7 @@ KNOWN_SPHERE_RADII = 1.4
 HIDDEN_APART_RADII = 1.2
 """Two starts for hidden spheres at least 0.6 D (1.2 R) apart, the closest separation of candidates."""
 EVERY_ROW = np.int64(1)
-"""The row stride of an annulus read whole (:func:`gather`); a numpy integer, because numba compiles a kernel called
-with a literal constant once more for that constant."""
+"""The row stride of an annulus read whole (:func:`gather`); a numpy integer (:mod:`pipeline.compiled`)."""
 
 
 @numba.njit(nogil=True, cache=True, inline="always")

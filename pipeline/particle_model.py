@@ -105,6 +105,18 @@ class Templates:
     dady: np.ndarray
 
 
+def _pixel_means(samples: np.ndarray, supersample: int) -> np.ndarray:
+    """The mean of each pixel's ``supersample``² samples of (phases, rows × s, columns × s) ``samples``: sums of
+    strided slices, row samples first (numpy's mean over two axes of the 5-d view is several times slower)."""
+    rows = samples[:, 0::supersample].copy()
+    for offset in range(1, supersample):
+        rows += samples[:, offset::supersample]
+    pooled = rows[:, :, 0::supersample].copy()
+    for offset in range(1, supersample):
+        pooled += rows[:, :, offset::supersample]
+    return pooled / (supersample * supersample)
+
+
 @functools.lru_cache(maxsize=8)
 def build_templates(look: Look, supersample: int, phases: int = PHASES, centre: int = 0) -> Templates:
     """Integrate ``look`` over each pixel with ``supersample``² samples for every sub-pixel phase (cached: the
@@ -120,32 +132,31 @@ def build_templates(look: Look, supersample: int, phases: int = PHASES, centre: 
     sample = (pixel[:, None] + offsets[None, :]).ravel()  # sample coordinates along one axis, grouped by pixel
     phase = np.arange(phases + 1) / phases
     shape = (phases + 1, phases + 1, size, size)
-    arrays = {name: np.empty(shape, dtype=np.float32) for name in ("f", "alpha", "dfdx", "dfdy", "dadx", "dady")}
+    opacity_is_brightness = look.kind == "disk"  # then α and its derivatives are f's, pooled once and shared
+    names = ("f", "dfdx", "dfdy") if opacity_is_brightness else ("f", "alpha", "dfdx", "dfdy", "dadx", "dady")
+    arrays = {name: np.empty(shape, dtype=np.float32) for name in names}
     dx = sample[None, :] - (centre + phase[:, None])  # (phase, sample) along x; the same along y
     step = DERIVATIVE_STEP_PX
     for b in range(phases + 1):
         ry = dx[b][:, None]  # (sample y, 1)
         rx = dx[:, None, :]  # (phase a, 1, sample x)
         r = np.sqrt(rx**2 + ry**2)
-        f, alpha = look.profile(r)
-        f_hi, alpha_hi = look.profile(r + step)
-        f_lo, alpha_lo = look.profile(np.abs(r - step))
         safe = np.where(r > 0, r, 1.0)
-        df_dr = (f_hi - f_lo) / (2 * step)
-        da_dr = (alpha_hi - alpha_lo) / (2 * step)
         # ∂/∂x_c of g(|p − c|) = −g′(r) (p_x − c_x)/r; zero at r = 0 by symmetry.
         cos_x = np.where(r > 0, rx / safe, 0.0)
         cos_y = np.where(r > 0, ry / safe, 0.0)
-        for name, values in (
-            ("f", f),
-            ("alpha", alpha),
-            ("dfdx", -df_dr * cos_x),
-            ("dfdy", -df_dr * cos_y),
-            ("dadx", -da_dr * cos_x),
-            ("dady", -da_dr * cos_y),
-        ):
-            pooled = values.reshape(phases + 1, size, supersample, size, supersample).mean(axis=(2, 4))
-            arrays[name][b] = pooled
+        f, alpha = look.profile(r)
+        f_hi, alpha_hi = look.profile(r + step)
+        f_lo, alpha_lo = look.profile(np.abs(r - step))
+        df_dr = (f_hi - f_lo) / (2 * step)
+        fields = {"f": f, "dfdx": -df_dr * cos_x, "dfdy": -df_dr * cos_y}
+        if not opacity_is_brightness:
+            da_dr = (alpha_hi - alpha_lo) / (2 * step)
+            fields.update(alpha=alpha, dadx=-da_dr * cos_x, dady=-da_dr * cos_y)
+        for name, values in fields.items():
+            arrays[name][b] = _pixel_means(values, supersample)
+    if opacity_is_brightness:
+        arrays.update(alpha=arrays["f"], dadx=arrays["dfdx"], dady=arrays["dfdy"])
     return Templates(look=look, phases=phases, centre=centre, **arrays)
 
 

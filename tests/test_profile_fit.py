@@ -18,7 +18,7 @@ from pipeline.detect import (
     method_for_look,
 )
 from pipeline.detect.diameter import estimate_outline_diameter, spacing_px
-from pipeline.detect.profile_fit import measure_profile
+from pipeline.detect.profile_fit import measure_profile, savitzky_golay
 from pipeline.store import open_run
 from synthetic.render import Camera, FrameInput, frame_inputs
 from synthetic.simulate import simulate
@@ -101,6 +101,19 @@ def test_d_is_estimated_from_the_outline_on_the_specular_and_the_disk_looks(rend
     assert how == "the bright-disk fit" and abs(disk - D) < 0.1
     specular, how = estimated_diameter(specular_frames[0][0], config())
     assert how.startswith("the outline") and abs(specular - D) < 0.1
+
+
+def test_the_profile_smoothing_is_savitzky_and_golay_s():
+    """The quadratic's weights over five points are Savitzky & Golay's table, (−3, 12, 17, 12, −3) / 35; a parabola
+    comes through unchanged, its ends included; a window it cannot smooth is refused."""
+    impulse = np.zeros(11)
+    impulse[5] = 35.0
+    assert np.allclose(savitzky_golay(impulse, 5)[3:8], [-3, 12, 17, 12, -3], atol=1e-12)
+    r = np.linspace(0.0, 3.0, 31)
+    parabola = 2.0 - 0.7 * r + 0.3 * r**2
+    assert np.abs(savitzky_golay(parabola, 7) - parabola).max() < 1e-12
+    with pytest.raises(ValueError, match="odd window of 4"):
+        savitzky_golay(parabola, 4)
 
 
 def test_the_spacing_of_a_square_lattice_is_its_pitch():

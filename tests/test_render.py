@@ -60,6 +60,47 @@ def test_templates_match_the_pixel_area_integral():
     assert np.abs(image - exact).max() < 2e-3
 
 
+LOOKS = {
+    "disk": Look("disk", 8.0, 1.0, 1.0, 0.0, 1.0, 0.0),
+    "specular": Look("specular", 8.0, 1.0, 1.0, 5.0, 1.2, 0.4),
+    "gaussian": Look("gaussian", 0.0, 1.0, 2.5, 0.0, 1.0, 0.0),
+}
+
+
+@pytest.mark.parametrize("kind", LOOKS)
+def test_templates_hold_each_pixel_s_mean_of_the_look_and_its_derivatives(kind):
+    """Every template at a sub-pixel phase against the same s × s samples of each pixel summed directly: f and α,
+    and their derivatives in the centre against central differences of those means (a disk's α is its f; a specular
+    sphere's is not)."""
+    look, samples, phases = LOOKS[kind], 3, 4
+    templates = build_templates(look, samples, phases)
+    offsets = (np.arange(samples) + 0.5) / samples - 0.5
+    rows, cols = np.indices(templates.f.shape[2:])
+    sy, sx = rows[..., None, None] + offsets[:, None], cols[..., None, None] + offsets[None, :]
+
+    def means(cx, cy):
+        f, alpha = look.profile(np.hypot(sx - cx, sy - cy))
+        return f.mean(axis=(2, 3)), alpha.mean(axis=(2, 3))
+
+    step = 1e-4
+    for b, a in ((0, 0), (1, 3), (4, 2)):
+        cx, cy = templates.centre + a / phases, templates.centre + b / phases
+        f, alpha = means(cx, cy)
+        (fx1, ax1), (fx0, ax0) = means(cx + step, cy), means(cx - step, cy)
+        (fy1, ay1), (fy0, ay0) = means(cx, cy + step), means(cx, cy - step)
+        expected = {
+            "f": f,
+            "alpha": alpha,
+            "dfdx": (fx1 - fx0) / (2 * step),
+            "dfdy": (fy1 - fy0) / (2 * step),
+            "dadx": (ax1 - ax0) / (2 * step),
+            "dady": (ay1 - ay0) / (2 * step),
+        }
+        for name, values in expected.items():
+            scale = max(float(np.abs(values).max()), 1e-3)
+            assert np.abs(getattr(templates, name)[b, a] - values).max() <= 1e-5 * scale, (name, b, a)
+
+
 def test_crlb_of_a_gaussian_spot_matches_the_closed_form():
     """σ_x = (σ_n / A) √(2/π) for a Gaussian spot of amplitude A under uniform Gaussian noise σ_n."""
     scene = small_scene(

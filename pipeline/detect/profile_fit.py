@@ -256,6 +256,34 @@ def fit_profiles(image, xs, ys, table, slope, region, steps, plate, cover, start
     return ep, mass
 
 
+SMOOTHING_ORDER = 2
+"""Degree of the polynomial of the profile's Savitzky–Golay smoothing."""
+
+
+def savitzky_golay(values: np.ndarray, window: int, order: int = SMOOTHING_ORDER) -> np.ndarray:
+    """``values`` smoothed by the least-squares polynomial of degree ``order`` through each odd ``window`` of them
+    (A. Savitzky & M. J. E. Golay, Anal. Chem. 36, 1627 (1964)): in the middle, the polynomial's value at the
+    window's centre; in the first and last half-windows, the polynomial through the first or last window, evaluated
+    there (``scipy.signal.savgol_filter``'s ``mode="interp"``, whose module takes over a second to import on every
+    run that measures a profile)."""
+    values = np.asarray(values, dtype=np.float64)
+    half = window // 2
+    if window % 2 == 0 or values.size < window or order >= window:
+        raise ValueError(f"{values.size} values cannot be smoothed over an odd window of {window} with degree {order}")
+    offsets = np.arange(-half, half + 1, dtype=np.float64)
+    # Row 0 of the pseudo-inverse of the window's Vandermonde matrix gives the polynomial's constant term, its value
+    # at the centre, as a weighted sum of the window's values.
+    weights = np.linalg.pinv(np.vander(offsets, order + 1, increasing=True))[0]
+    smoothed = np.empty_like(values)
+    smoothed[half : values.size - half] = np.correlate(values, weights, mode="valid")
+    ends = np.arange(window, dtype=np.float64)
+    first = np.polynomial.polynomial.polyfit(ends, values[:window], order)
+    last = np.polynomial.polynomial.polyfit(ends, values[-window:], order)
+    smoothed[:half] = np.polynomial.polynomial.polyval(ends[:half], first)
+    smoothed[values.size - half :] = np.polynomial.polynomial.polyval(ends[window - half :], last)
+    return smoothed
+
+
 def profile_about(
     frame: np.ndarray,
     xs: np.ndarray,
@@ -281,10 +309,7 @@ def profile_about(
     brightness = total[:bins][filled] / count[:bins][filled]
     grid = (np.arange(bins) + 0.5) * PROFILE_BIN_PX
     brightness = np.interp(grid, r, brightness)
-    window = 2 * round(0.5 * PROFILE_SMOOTHING_PX / PROFILE_BIN_PX) + 1
-    from scipy.signal import savgol_filter  # imported on use: scipy.signal takes 0.4 s to import
-
-    brightness = savgol_filter(brightness, window, 2, mode="interp")
+    brightness = savitzky_golay(brightness, 2 * round(0.5 * PROFILE_SMOOTHING_PX / PROFILE_BIN_PX) + 1)
     # Start at r = 0 with a flat top: T′(0) = 0.
     return RadialProfile(np.r_[0.0, grid], np.r_[brightness[0], brightness])
 

@@ -267,7 +267,14 @@ def run_into(
     settings = run_settings(config)
     target = Path(target)
     plan = plan_detection(
-        movie, settings["detect"], method=method, diameter_px=diameter_px, frames=frames, region=region, fps=fps
+        movie,
+        settings["detect"],
+        method=method,
+        diameter_px=diameter_px,
+        frames=frames,
+        region=region,
+        fps=fps,
+        workers=workers,
     )
     with plan.movie:
         fingerprint = file_fingerprint(movie) if isinstance(movie, (str, os.PathLike)) and Path(movie).is_file() else {}

@@ -161,6 +161,7 @@ def _detect_into(target: Path, args: argparse.Namespace, settings: dict, source:
             source=source,
             look_check=not args.quiet,
             fps=args.fps,
+            workers=args.workers,
         )
         with plan.movie:
             say_notes(plan.notes, args)

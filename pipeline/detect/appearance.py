@@ -42,6 +42,7 @@ from pipeline.detect.diameter import estimated_diameter
 from pipeline.detect.edge_fit import FastLocator
 from pipeline.detect.frame_ops import disk_mask, levels
 from pipeline.detect.look import bright_share
+from pipeline.parallel import default_workers, ordered_map
 
 MORPHOLOGY_DIAMETERS = 1.25
 """The opening's disk, in D: wider than any sphere's image, so that it reaches the plate beside each."""
@@ -154,39 +155,43 @@ class Polarity:
     diameter: tuple[float, str] | None
 
 
-def decide_polarity(frame: np.ndarray, config: DetectConfig) -> Polarity:
+def _reading(image: np.ndarray, config: DetectConfig) -> tuple[float, tuple[float, str] | None, str | None, np.ndarray]:
+    """What one polarity of the first frame shows (:func:`decide_polarity`): the bright share of the fast method's
+    disks (−1 where it is not finite), D as estimated there (None where D is given), why D could not be estimated
+    (None where it could; the share is then −1), and the disks (x, y, …)."""
+    estimate = None
+    if not config.diameter_px:
+        try:
+            estimate = estimated_diameter(image, config)
+        except ValueError as error:
+            return -1.0, None, str(error), np.zeros((0, 2))
+    diameter = estimate[0] if estimate else config.diameter_px
+    table = FastLocator(dataclasses.replace(config, method="fast", diameter_px=diameter)).locate_array(image)
+    share = bright_share(image, table, diameter)
+    return (share if np.isfinite(share) else -1.0), estimate, None, table
+
+
+def decide_polarity(frame: np.ndarray, config: DetectConfig, workers: int | None = None) -> Polarity:
     """Whether the spheres of ``frame`` are darker than the plate: the fast method's disks in the frame and in its
     inverse (:func:`inverted`), each with D as given or estimated on that frame, and the bright share of each
     (:func:`pipeline.detect.look.bright_share`); the spheres are dark when the inverse's is the higher and the
     middles of its disks are darker than the plate in the frame as it is (:func:`darker_than_plate`). Where D is
     estimated on both and both show disks (bright shares of at least :data:`SIZES_DECIDE_MIN_SHARE`) of sizes more
     than :data:`SIZES_DECIDE_RATIO` apart, the larger are the spheres: the smaller are the gaps of a dense layer,
-    which in a layer of bright spheres moving out of the plane show as round as the spheres do.
+    which in a layer of bright spheres moving out of the plane show as round as the spheres do. The two polarities
+    are read on up to two of ``workers`` threads (default one per core): their fits release the GIL.
 
     Raises
     ------
     ValueError
         If D is not given and cannot be estimated on either frame.
     """
-    shares, diameters, problems = [], [], []
-    inverse_table = np.zeros((0, 2))
-    for image in (frame, inverted(frame)):
-        estimate = None
-        if not config.diameter_px:
-            try:
-                estimate = estimated_diameter(image, config)
-            except ValueError as error:
-                problems.append(str(error))
-                shares.append(-1.0)
-                diameters.append(None)
-                continue
-        diameter = estimate[0] if estimate else config.diameter_px
-        chosen = dataclasses.replace(config, method="fast", diameter_px=diameter)
-        table = FastLocator(chosen).locate_array(image)
-        share = bright_share(image, table, diameter)
-        shares.append(share if np.isfinite(share) else -1.0)
-        diameters.append(estimate)
-        inverse_table = table
+    images = (frame, inverted(frame))
+    threads = min(2, workers or default_workers())
+    readings = list(ordered_map(lambda image: _reading(image, config), images, workers=threads, batch=1))
+    shares = [share for share, _, _, _ in readings]
+    diameters = [estimate for _, estimate, _, _ in readings]
+    problems = [problem for _, _, problem, _ in readings if problem is not None]
     if len(problems) == 2:
         raise ValueError(problems[0])
     if problems:  # D is estimated on one polarity only: the other shows nothing like spheres
@@ -199,7 +204,7 @@ def decide_polarity(frame: np.ndarray, config: DetectConfig) -> Polarity:
             dark = inverse > as_is
             return Polarity(dark, shares[0], shares[1], diameters[int(dark)])
     dark = shares[1] > shares[0] and darker_than_plate(
-        frame, inverse_table, diameters[1][0] if diameters[1] else config.diameter_px
+        frame, readings[1][3], diameters[1][0] if diameters[1] else config.diameter_px
     )
     return Polarity(dark, shares[0], shares[1], diameters[int(dark)])
 

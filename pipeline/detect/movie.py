@@ -210,7 +210,7 @@ def detect_movie(
     frames, region
         The frames (start, stop) and the region ((x0, x1), (y0, y1)) in px to detect in; default all.
     workers
-        Threads detecting frames (default one per core).
+        Threads detecting frames, and reading the first frame's two polarities (default one per core).
     fps
         The frame rate, where the movie does not record it (TIFF stacks, folders of images) or records it wrong;
         linking takes its search range from it.
@@ -237,7 +237,15 @@ def detect_movie(
     [[25.3, 24.6], [61.3, 24.6]]
     """
     plan = plan_detection(
-        movie, config, method=method, diameter_px=diameter_px, frames=frames, region=region, fps=fps, **settings
+        movie,
+        config,
+        method=method,
+        diameter_px=diameter_px,
+        frames=frames,
+        region=region,
+        fps=fps,
+        workers=workers,
+        **settings,
     )
     with plan.movie:
         table = pd.concat(list(plan.chunks(workers)), ignore_index=True)
@@ -262,13 +270,15 @@ def plan_detection(
     source: str = "detect.toml",
     look_check: bool = True,
     fps: float | None = None,
+    workers: int | None = None,
     **settings: Any,
 ) -> DetectionPlan:
     """Open the movie and decide what its frames are fitted with (module docstring); the arguments are those of
     :func:`detect_movie`, ``source`` names the configuration in errors. ``look_check`` asks whether the spheres look
     like the fits' bright disks (:func:`pipeline.detect.look.look_note`, which changes no decision:
     ``grainpipe detect --quiet`` leaves it out). Whether the first frame shows a layer of spheres at all is always
-    judged (:mod:`pipeline.detect.quality`).
+    judged (:mod:`pipeline.detect.quality`). ``workers`` threads (default one per core) read the first frame's two
+    polarities, as they detect the frames in :meth:`DetectionPlan.chunks`.
 
     Raises
     ------
@@ -288,14 +298,20 @@ def plan_detection(
     if fps is not None:
         reader.attrs["fps"] = float(fps)
     try:
-        return _decide(reader, data, method is not None, diameter_px, source, look_check)
+        return _decide(reader, data, method is not None, diameter_px, source, look_check, workers)
     except BaseException:
         reader.close()
         raise
 
 
 def _decide(
-    reader: MovieReader, data: dict, method_given: bool, diameter_px: float | None, source: str, look_check: bool
+    reader: MovieReader,
+    data: dict,
+    method_given: bool,
+    diameter_px: float | None,
+    source: str,
+    look_check: bool,
+    workers: int | None,
 ) -> DetectionPlan:
     """The decisions of :func:`plan_detection` on an open reader."""
     start = reader.selection.start
@@ -335,7 +351,7 @@ def _decide(
         return _finish(reader, config.diameter_px == 0, *_spots(reader, config, as_read, notes), as_read, look_check)
     asked, noted = config, list(notes)
     saturated = saturated_share(as_read)
-    appearance, estimate = _appearance(reader, config, as_read, notes, saturated > MAX_SATURATED_ESTIMATE)
+    appearance, estimate = _appearance(reader, config, as_read, notes, saturated > MAX_SATURATED_ESTIMATE, workers)
     first = appearance.prepare(as_read)
     estimated = config.diameter_px == 0
     if estimated:
@@ -547,7 +563,12 @@ def _finish(
 
 
 def _appearance(
-    reader: MovieReader, config: DetectConfig, frame: np.ndarray, notes: list[Note], clipped_flat: bool
+    reader: MovieReader,
+    config: DetectConfig,
+    frame: np.ndarray,
+    notes: list[Note],
+    clipped_flat: bool,
+    workers: int | None,
 ) -> tuple[Appearance, tuple[float, str] | None]:
     """How the frames are prepared (:mod:`pipeline.detect.appearance`): the polarity as configured or decided from
     ``frame`` (the first frame as read), and the back-light or uneven plate taken out; and D as estimated on the
@@ -555,12 +576,12 @@ def _appearance(
     (:func:`pipeline.detect.diameter.refined_estimate`), the back-light or plate taken again for the refined D (taken
     for a D 0.5 % off, the back-lit φ = 0.80 layer's light cost its y axis 5 % of σ). Bright spheres
     ``clipped_flat`` (more than :data:`~pipeline.detect.quality.MAX_SATURATED_ESTIMATE` of the pixels saturated) are
-    left as read."""
+    left as read. ``workers`` threads read the two polarities (:func:`pipeline.detect.appearance.decide_polarity`)."""
     start = reader.selection.start
     estimate = None
     try:
         if config.polarity == "auto":
-            polarity = decide_polarity(frame, config)
+            polarity = decide_polarity(frame, config, workers)
             dark, estimate = polarity.dark, polarity.diameter
         else:
             dark = config.polarity == "dark"

@@ -72,34 +72,15 @@ def say_notes(notes: Iterable[Any], args: argparse.Namespace) -> None:
 
 @contextmanager
 def compile_note(args: argparse.Namespace) -> Iterator[None]:
-    """Within it, say once on standard error that grainpipe's compiled kernels are being compiled, when numba
-    compiles the first of them: after an install or an upgrade the first detection waits for that, once, and a user
-    should know the wait is not the movie's. Numba's compile event fires only for a real compilation, never for a
-    kernel loaded from its cache. Like a progress bar, the note is for a terminal and never with ``--quiet``: a
-    script or a log sees a refused movie's one line only."""
+    """Within it, say once on standard error that grainpipe's kernels are being compiled, when numba compiles the
+    first of them (:func:`pipeline.compiled.first_compilation`). Like a progress bar, the note is for a terminal and
+    never with ``--quiet``: a script or a log sees a refused movie's one line only."""
     if args.quiet or not sys.stderr.isatty():
         yield
         return
-    from numba.core import event
+    from pipeline.compiled import COMPILE_NOTE, first_compilation
 
-    class FirstCompile(event.Listener):
-        said = False
-
-        def on_start(self, occurrence: event.Event) -> None:
-            dispatcher = occurrence.data["dispatcher"]
-            if not self.said and dispatcher.py_func.__module__.startswith("pipeline."):
-                self.said = True
-                print(
-                    "note: compiling the fits for this machine, once after installing (a minute or two); later runs "
-                    "load them from numba's cache",
-                    file=sys.stderr,
-                    flush=True,
-                )
-
-        def on_end(self, occurrence: event.Event) -> None:
-            return None
-
-    with event.install_listener("numba:compile", FirstCompile()):
+    with first_compilation(lambda: print(f"note: {COMPILE_NOTE}", file=sys.stderr, flush=True)):
         yield
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextvars
 import os
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
@@ -30,7 +31,8 @@ def ordered_map(
     the workers ``batch`` at a time: a task per item costs a thread hand-over per frame, which is a noticeable
     part of a fast detector's frame. At most ``lookahead`` × ``workers`` batches are in flight, so memory stays
     bounded. If drawing an item raises, the results of the items drawn before it are yielded first, then the error
-    is raised.
+    is raised. Each batch runs in a copy of the caller's context variables, as the caller would (a Dask worker finds
+    itself through one, :func:`distributed.get_worker`).
     """
     workers = workers or default_workers()
     if workers == 1:
@@ -56,7 +58,7 @@ def ordered_map(
                 failure = error
             if not chunk:
                 break
-            pending.append(pool.submit(run, chunk))
+            pending.append(pool.submit(contextvars.copy_context().run, run, chunk))
             if len(chunk) < batch:
                 break
             if len(pending) > lookahead * workers:

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pipeline.compiled import COMPILE_NOTE, first_compilation
 from pipeline.config import read_toml
 from pipeline.errors import InputError
 from synthetic.scene import DENSEST_PACKING, scene_path
@@ -112,6 +113,9 @@ def _phi(value: Any, path: str | os.PathLike[str]) -> float:
 
 PROGRESS_TOPIC = "grainpipe-sweep-stage"
 """The Dask event topic on which a worker says which stage of which movie it starts."""
+COMPILING = "compiling"
+"""What a worker says on the topic, in place of a stage, when it starts compiling grainpipe's kernels: each process
+of a fresh install compiles them once (:func:`pipeline.compiled.first_compilation`)."""
 
 
 def run_task(
@@ -119,7 +123,14 @@ def run_task(
 ) -> str:
     """One movie of a sweep into ``folder/runs/<key>.h5`` (and, synthetic, its truth's measures into
     ``folder/truth/<key>.h5``), each written beside its name and moved into place when complete; returns the
-    run file's path. This is what a Dask worker runs; ``on_stage(key, stage)`` is called as each stage starts."""
+    run file's path. This is what a Dask worker runs; ``on_stage(key, stage)`` is called as each stage starts, and
+    with :data:`COMPILING` when the process first compiles grainpipe's kernels."""
+    with first_compilation(lambda: on_stage(task.key, COMPILING) if on_stage is not None else None):
+        return _run_stages(task, folder, detect_workers, on_stage)
+
+
+def _run_stages(task: MovieTask, folder: str, detect_workers: int, on_stage: Callable[[str, str], None] | None) -> str:
+    """The stages of :func:`run_task`."""
     from pipeline.chain import run_movie, run_settings
     from pipeline.config import build
     from pipeline.metrics import MetricsConfig, measure
@@ -218,8 +229,14 @@ def run_sweep(
     cores = os.cpu_count() or 1
     done = [0]
 
+    compiling_said = [False]
+
     def stage_started(key: str, stage: str) -> None:
-        say(f"{key}: {stage} ({done[0]}/{len(pending)} movies done)")
+        if stage != COMPILING:
+            say(f"{key}: {stage} ({done[0]}/{len(pending)} movies done)")
+        elif not compiling_said[0]:  # every worker process compiles; the wait is said once
+            compiling_said[0] = True
+            say(f"{key}: {COMPILE_NOTE}")
 
     refused: dict[str, InputError] = {}
 

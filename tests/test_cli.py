@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import threading
 
 import numpy as np
 import pytest
@@ -124,6 +125,17 @@ def _kernel_of(module: str):
 
     twice.__module__ = module
     return numba.njit(twice)
+
+
+def test_the_first_compilation_is_told_once_from_whichever_thread_compiles():
+    from pipeline.compiled import first_compilation
+    from pipeline.parallel import ordered_map
+
+    told, kernels = [], [_kernel_of("pipeline.probe") for _ in range(4)]
+    with first_compilation(lambda: told.append(threading.get_ident())):
+        assert list(ordered_map(lambda kernel: kernel(3), kernels, 2, batch=1)) == [6] * 4
+    assert len(told) == 1
+    assert _kernel_of("pipeline.probe")(1) == 2 and len(told) == 1  # outside the context: not told
 
 
 @pytest.mark.parametrize("quiet, terminal", [(False, True), (True, True), (False, False)])

@@ -47,3 +47,18 @@ def test_at_most_lookahead_times_workers_batches_are_in_flight():
         consumed += 1
         assert len(drawn) - consumed <= (2 * 2 + 1) * 3
     assert consumed == 100
+
+
+def test_the_workers_see_the_caller_s_context_variables():
+    """As the caller would: a Dask task's threads find their worker through one."""
+    import contextvars
+
+    movie = contextvars.ContextVar("movie")
+    movie.set("phi_0.7000")
+
+    def seen_from_a_thread(item):
+        time.sleep(0.002)
+        return movie.get(None), threading.get_ident()
+
+    seen = list(ordered_map(seen_from_a_thread, range(12), 2, batch=1))
+    assert all(value == "phi_0.7000" for value, _ in seen) and len({ident for _, ident in seen}) > 1

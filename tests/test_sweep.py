@@ -180,3 +180,25 @@ def test_a_movie_that_shows_no_spheres_is_left_out_and_the_rest_is_finished(tmp_
     assert len(lines) == 1 and str(bubbles) in lines[0] and "left out of the curve" in lines[0]
     assert pd.read_csv(out / "results" / "curve.csv").phi.tolist() == [0.70, 0.72]
     assert not (out / "runs" / "phi_0.7500.h5").exists()
+
+
+def test_the_kernels_compiling_in_the_workers_is_said_once(tmp_path, monkeypatch):
+    """Each worker process of a fresh install says when it starts compiling; the sweep says it once, beside the
+    movie that waits for it."""
+    from pipeline.compiled import COMPILE_NOTE
+    from synthetic import sweep
+
+    def compiling_then_detecting(task, folder, cores, on_stage):
+        on_stage(task.key, sweep.COMPILING)
+        on_stage(task.key, "detect")
+        return str(Path(folder, "runs", f"{task.key}.h5"))
+
+    monkeypatch.setattr(sweep, "run_task", compiling_then_detecting)
+    said: list[str] = []
+    tasks = [sweep.MovieTask(0.6, scene="small"), sweep.MovieTask(0.7, scene="small")]
+    sweep.run_sweep(tasks, tmp_path, 0, None, False, said.append)
+    assert said[0] == f"phi_0.6000: {COMPILE_NOTE}" and sum(COMPILE_NOTE in line for line in said) == 1
+    assert [line for line in said if "detect" in line] == [
+        "phi_0.6000: detect (0/2 movies done)",
+        "phi_0.7000: detect (1/2 movies done)",
+    ]

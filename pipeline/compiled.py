@@ -24,8 +24,8 @@ every sum is taken in the order the source gives, whichever copy runs; the fast 
 bench report's detection rows)."""
 
 COMPILE_NOTE = (
-    "compiling the fits for this machine, once after installing (a minute or two); later runs load them from numba's "
-    "cache"
+    "compiling grainpipe's numerical kernels for this machine, once after installing (a minute or two); later runs "
+    "load them from numba's cache"
 )
 """What is said when the first of grainpipe's kernels compiles."""
 

@@ -278,7 +278,7 @@ def plan_detection(
     like the fits' bright disks (:func:`pipeline.detect.look.look_note`, which changes no decision:
     ``grainpipe detect --quiet`` leaves it out). Whether the first frame shows a layer of spheres at all is always
     judged (:mod:`pipeline.detect.quality`). ``workers`` threads (default one per core) read the first frame's two
-    polarities, as they detect the frames in :meth:`DetectionPlan.chunks`.
+    polarities; :meth:`DetectionPlan.chunks` takes the threads that detect the frames.
 
     Raises
     ------

@@ -235,7 +235,9 @@ def _dual_cells(sites, triangles, across, on_hull, window, degenerate):  # pragm
             if not (math.hypot(cx - sites[site, 0], cy - sites[site, 1]) < edge):
                 kept[site] = False
     start = np.zeros(n + 1, np.int64)
-    start[1:] = np.cumsum(count)
+    # Element by element: numba compiles a message for an array assigned to a slice (3 s a kernel).
+    for site in range(n):
+        start[site + 1] = start[site] + count[site]
     fill = start[:-1].copy()
     around = np.empty(3 * m, np.int64)
     for t in range(m):

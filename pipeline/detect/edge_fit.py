@@ -79,6 +79,7 @@ from pipeline.detect.frame_ops import (
     TRANSMITTANCE_REACH_PX,
     disc_mean,
     drop_duplicates,
+    median,
     moments,
     neighbours,
     peaks,
@@ -419,11 +420,12 @@ def fit_edges(image, model, fits, steps, active):  # pragma: no cover - compiled
     step = np.zeros(unknowns)
     column = np.zeros(unknowns)
     moved = np.full(count, np.inf)  # each centre's last step, px
-    normal_cap = np.zeros((3, 3))
-    rhs_cap = np.zeros(3)
-    lower_cap = np.zeros((3, 3))
-    step_cap = np.zeros(3)
-    column_cap = np.zeros(3)
+    cap_count = 3 if fit_size else 2
+    normal_cap = np.zeros((cap_count, cap_count))
+    rhs_cap = np.zeros(cap_count)
+    lower_cap = np.zeros((cap_count, cap_count))
+    step_cap = np.zeros(cap_count)
+    column_cap = np.zeros(cap_count)
     cap_unknowns = np.array([0, 1, 4])  # x, y and (with fit_size) the size
     coarse = max(1, round(2.0 * (radius + FIT_HALF_WIDTH_PX) / COARSE_ROWS))
     height, width = image.shape
@@ -443,7 +445,7 @@ def fit_edges(image, model, fits, steps, active):  # pragma: no cover - compiled
         if step_index > 0:
             fitted = noise[np.isfinite(noise) & (noise > 0.0)]
             if fitted.shape[0]:
-                limit = HUBER_NOISES * np.median(fitted)
+                limit = HUBER_NOISES * median(fitted)
         for m in range(count):
             if not active[m]:
                 continue
@@ -509,19 +511,18 @@ def fit_edges(image, model, fits, steps, active):  # pragma: no cover - compiled
                     if j < unknowns:
                         normal[i, j] = normal[j, i] = sums[k]
                     k += 1
-            rhs[:] = sums[15 : 15 + unknowns]
+            # Element by element: numba compiles a message for an array assigned to a slice (3 s a kernel).
+            for i in range(unknowns):
+                rhs[i] = sums[15 + i]
             if cap:  # the centre alone (and the size): rows and columns of A and B taken out
                 kept = cap_unknowns
-                n = 3 if fit_size else 2
-                for i in range(n):
+                for i in range(cap_count):
                     rhs_cap[i] = rhs[kept[i]]
-                    for j in range(n):
+                    for j in range(cap_count):
                         normal_cap[i, j] = normal[kept[i], kept[j]]
-                ok, inverse_xx, inverse_yy = _solve(
-                    normal_cap[:n, :n], rhs_cap[:n], lower_cap[:n, :n], step_cap[:n], column_cap[:n]
-                )
+                ok, inverse_xx, inverse_yy = _solve(normal_cap, rhs_cap, lower_cap, step_cap, column_cap)
                 step[:] = 0.0
-                for i in range(n):
+                for i in range(cap_count):
                     step[kept[i]] = step_cap[i]
             else:
                 ok, inverse_xx, inverse_yy = _solve(normal, rhs, lower, step, column)
@@ -659,8 +660,8 @@ def _hidden_kept(image, fits, settled, count, converged, radius):  # pragma: no 
     residual and ``ep`` to compare (a sliver of a pixel or two is fitted on the few pixels the model lacks most): it
     must make the spheres it reaches fit better."""
     keep = converged
-    typical_noise = np.median(settled.noise)
-    typical_ep = np.median(settled.ep)
+    typical_noise = median(settled.noise)
+    typical_ep = median(settled.ep)
     x, y, noise = fits.x, fits.y, fits.noise
     height, width = image.shape
     for m in range(count, x.shape[0]):

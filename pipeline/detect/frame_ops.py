@@ -36,6 +36,21 @@ def shrink_factor(diameter_px: float) -> int:
 
 
 @numba.njit(nogil=True, cache=True)
+def median(values):  # pragma: no cover - compiled
+    """``np.median`` of a 1-d float64 array, for every kernel that needs one. Numba compiles its median anew (about
+    2 s) for each set of compiler flags among the kernels that call it directly; through this kernel it is compiled
+    once."""
+    return np.median(values)
+
+
+@numba.njit(nogil=True, cache=True)
+def stable_order(keys):  # pragma: no cover - compiled
+    """``np.argsort(keys, kind="mergesort")`` of 1-d float64 keys, for every kernel that sorts: numba compiles its
+    merge sort (about 2 s) for each key type and caller, through this kernel once."""
+    return np.argsort(keys, kind="mergesort")
+
+
+@numba.njit(nogil=True, cache=True)
 def peaks(field, dilated, level, separation, factor):  # pragma: no cover - compiled
     """Full-frame (x, y) of the local maxima of a map of the shrunk frame above ``level`` (``dilated`` is the map's
     running maximum over the separation disk), highest first, none closer than ``separation`` (shrunk px) to a
@@ -66,7 +81,7 @@ def peaks(field, dilated, level, separation, factor):  # pragma: no cover - comp
                 xs[k] = x + ox
                 ys[k] = y + oy
                 k += 1
-    order = np.argsort(-values, kind="mergesort")
+    order = stable_order(-values)
     keep = np.ones(count, dtype=np.bool_)
     if count > 1:
         starts, near = neighbours(xs, ys, separation)
@@ -96,7 +111,7 @@ def neighbours(xs, ys, reach):  # pragma: no cover - compiled
         cell_row[m] = int((ys[m] - y0) / reach)
         cell_column[m] = int((xs[m] - x0) / reach)
         cell[m] = cell_row[m] * columns + cell_column[m]
-    order = np.argsort(cell, kind="mergesort")
+    order = stable_order(cell.astype(np.float64))  # exact: cell indices lie far below 2**53
     first = np.zeros(rows * columns + 1, dtype=np.int64)
     for m in range(count):
         first[cell[m] + 1] += 1

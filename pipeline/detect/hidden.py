@@ -12,7 +12,7 @@ import numpy as np
 
 from pipeline.compiled import FASTMATH
 from pipeline.detect.edge_model import FIT_HALF_WIDTH_PX, annulus_buffers, bottom_first, gather
-from pipeline.detect.frame_ops import NOT_FOUND, TABLE_STEP_PX2, TRANSMITTANCE_REACH_PX, neighbours
+from pipeline.detect.frame_ops import NOT_FOUND, TABLE_STEP_PX2, TRANSMITTANCE_REACH_PX, median, neighbours
 
 MISFIT_FACTOR = 2.0
 
@@ -163,7 +163,7 @@ def overlap_starts(image, plate_map, fits, keep, radius, transparency, clip):
     found_y = []
     if kept.shape[0] == 0:
         return np.array(found_x, dtype=np.float64), np.array(found_y, dtype=np.float64)
-    typical = np.median(noise[kept])
+    typical = median(noise[kept])
     height, width = image.shape
     hi = radius + FIT_HALF_WIDTH_PX
     outer = radius + TRANSMITTANCE_REACH_PX[1]
@@ -358,10 +358,10 @@ def edge_light_starts(image, plate_map, fits, keep, radius, transparency, clip, 
         return np.array(found_x, dtype=np.float64), np.array(found_y, dtype=np.float64)
     height, width = image.shape
     textured = plate_map.shape[0] == height and plate_map.shape[1] == width
-    contrast = np.median(peak[kept] - plates[kept])
+    contrast = median(peak[kept] - plates[kept])
     if not contrast > 0.0:
         return np.array(found_x, dtype=np.float64), np.array(found_y, dtype=np.float64)
-    threshold = max(EDGE_LIGHT_CONTRAST * contrast, EDGE_LIGHT_NOISES * np.median(noise[kept]))
+    threshold = max(EDGE_LIGHT_CONTRAST * contrast, EDGE_LIGHT_NOISES * median(noise[kept]))
     scale = 1.0 / TABLE_STEP_PX2
     end = float(transparency.shape[0] - 2)
     reach = radius / math.sqrt(sizes[kept].min()) + TRANSMITTANCE_REACH_PX[1]

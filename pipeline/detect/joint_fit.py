@@ -125,7 +125,10 @@ def _gauss_newton(
         if not determinant > 1e-12 * (m[0, 0] * m[1, 1] * m[2, 2] + 1e-300):
             continue
         inverse = np.linalg.inv(m)
-        steps[n] = inverse @ v
+        step = inverse @ v
+        # Element by element: numba compiles a message for an array assigned to a slice (3 s a kernel).
+        for k in range(3):
+            steps[n, k] = step[k]
         noise = squares / (pixels - unknowns)
         variances[n, 0] = noise * inverse[0, 0]
         variances[n, 1] = noise * inverse[1, 1]

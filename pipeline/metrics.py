@@ -235,7 +235,8 @@ def _dual_cells(sites, triangles, across, on_hull, window, degenerate):  # pragm
             if not (math.hypot(cx - sites[site, 0], cy - sites[site, 1]) < edge):
                 kept[site] = False
     start = np.zeros(n + 1, np.int64)
-    # Element by element: numba compiles a message for an array assigned to a slice (3 s a kernel).
+    # Element by element: for an array assigned to a slice, numba compiles an error message, about 3 s
+    # for each set of compiler flags among the kernels.
     for site in range(n):
         start[site + 1] = start[site] + count[site]
     fill = start[:-1].copy()

@@ -511,7 +511,8 @@ def fit_edges(image, model, fits, steps, active):  # pragma: no cover - compiled
                     if j < unknowns:
                         normal[i, j] = normal[j, i] = sums[k]
                     k += 1
-            # Element by element: numba compiles a message for an array assigned to a slice (3 s a kernel).
+            # Element by element: for an array assigned to a slice, numba compiles an error message, about 3 s
+            # for each set of compiler flags among the kernels.
             for i in range(unknowns):
                 rhs[i] = sums[15 + i]
             if cap:  # the centre alone (and the size): rows and columns of A and B taken out

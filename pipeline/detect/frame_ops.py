@@ -46,7 +46,8 @@ def median(values):  # pragma: no cover - compiled
 @numba.njit(nogil=True, cache=True)
 def stable_order(keys):  # pragma: no cover - compiled
     """``np.argsort(keys, kind="mergesort")`` of 1-d float64 keys, for every kernel that sorts: numba compiles its
-    merge sort (about 2 s) for each key type and caller, through this kernel once."""
+    merge sort (about 2 s) for each key type and each set of compiler flags among its callers; through this kernel,
+    once."""
     return np.argsort(keys, kind="mergesort")
 
 

@@ -126,7 +126,8 @@ def _gauss_newton(
             continue
         inverse = np.linalg.inv(m)
         step = inverse @ v
-        # Element by element: numba compiles a message for an array assigned to a slice (3 s a kernel).
+        # Element by element: for an array assigned to a slice, numba compiles an error message, about 3 s
+        # for each set of compiler flags among the kernels.
         for k in range(3):
             steps[n, k] = step[k]
         noise = squares / (pixels - unknowns)

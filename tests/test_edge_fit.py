@@ -13,7 +13,16 @@ from pipeline.cli import main
 from pipeline.detect import FlatFielded, estimate_illumination, estimate_plate, make_locator
 from pipeline.detect.edge_fit import FastLocator
 from pipeline.detect.edge_model import bottom_first, opacity_tables
-from pipeline.detect.frame_ops import TABLE_STEP_PX2, TRANSMITTANCE_REACH_PX, levels, neighbours, shrink, shrink_factor
+from pipeline.detect.frame_ops import (
+    TABLE_STEP_PX2,
+    TRANSMITTANCE_REACH_PX,
+    levels,
+    median,
+    neighbours,
+    shrink,
+    shrink_factor,
+    stable_order,
+)
 from pipeline.detect.hidden import uncovered_starts
 from synthetic.render import Camera, FrameInput, frame_inputs
 from synthetic.simulate import simulate
@@ -198,6 +207,17 @@ def test_light_no_kept_fit_explains_becomes_a_start():
         taken = uncovered_starts(small, level, factor, xs[:2], ys[:2], keep, xs[2:], ys[2:], r)[0]
         explained = uncovered_starts(small, level, factor, xs, ys, np.ones(3, dtype=bool), none, none, r)[0]
         assert len(taken) == 0 and len(explained) == 0
+
+
+def test_the_shared_median_and_sort_are_numpy_s():
+    keys = np.array([2.0, -1.0, 2.0, 0.5, -1.0, 2.0])
+    assert list(stable_order(keys)) == [1, 4, 3, 0, 2, 5]  # equal keys keep their order
+    assert median(keys) == 1.25 and median(keys[:5]) == 0.5
+    rng = np.random.default_rng(4)
+    values = rng.normal(size=101)
+    assert median(values) == np.median(values) and median(values[:100]) == np.median(values[:100])
+    tied = rng.integers(0, 5, 300).astype(float)  # numba's quicksort would reorder these ties
+    assert np.array_equal(stable_order(tied), np.argsort(tied, kind="stable"))
 
 
 def test_neighbours_are_ordered_from_the_farthest_from_the_camera():
